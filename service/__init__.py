@@ -1,0 +1,1 @@
+"""The depth service: FastAPI + onnxruntime on CPU. Imports no torch."""

@@ -1,0 +1,122 @@
+"""The network against the authors' own TF forward pass (../shared/reference/golden, case A, 128x256).
+
+Weights follow the golden README's recipe exactly; thresholds are the README's recommended pass thresholds
+(>= 10x over float32 noise, far below what a wrong padding, sampler or ReLU gives).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from model import build_model
+from model.layers import correlation_1d
+from model.network import MonoResMatch
+from model.stem import StemFeatures
+from model.tf_names import TF_TO_TORCH_PERMUTATION, read_variable_table, tf_variable_name
+from tests.conftest import REFERENCE
+
+GOLDEN = REFERENCE / "golden" / "case_a_128x256.npz"
+HEADS = {f"disp{k}_loss{k}" for k in range(7)} | {"r_res0", "r_res1", "r_res2"}
+DISP_TOL = 2e-4
+FEATURE_TOL = 1e-4
+WARPED_TOL = 1e-3
+
+
+def recipe_weights(seed: int, head_bias: float) -> dict[str, np.ndarray]:
+    table = read_variable_table((REFERENCE / "tf_checkpoint_variables.md").read_text())
+    out: dict[str, np.ndarray] = {}
+    for i, (name, shape) in enumerate(table):
+        rng = np.random.default_rng(seed + i)
+        layer, kind = name.split("/")[-2:]
+        if len(shape) == 4:
+            fan_in = shape[0] * shape[1] * (shape[2] if kind == "weights" else shape[3])
+            out[name] = (rng.standard_normal(shape) * np.sqrt(2.0 / fan_in)).astype(np.float32)
+        elif kind == "biases" and layer in HEADS:
+            out[name] = np.full(shape, head_bias, dtype=np.float32)
+        else:
+            out[name] = (0.01 * rng.standard_normal(shape)).astype(np.float32)
+    return out
+
+
+def load_recipe(net: MonoResMatch, head_bias: float) -> None:
+    weights = recipe_weights(1000, head_bias)
+    state = {}
+    for key, value in net.state_dict().items():
+        tf_value = torch.from_numpy(weights[tf_variable_name(key)])
+        state[key] = tf_value.permute(*TF_TO_TORCH_PERMUTATION) if tf_value.ndim == 4 else tf_value
+        assert state[key].shape == value.shape, key
+    net.load_state_dict(state)
+
+
+def nchw(a: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(a).permute(0, 3, 1, 2)
+
+
+def max_diff(ours: torch.Tensor, golden: np.ndarray) -> float:
+    return float((ours - nchw(golden)).abs().max())
+
+
+@pytest.fixture(scope="module")
+def golden() -> dict[str, np.ndarray]:
+    return dict(np.load(GOLDEN))
+
+
+@pytest.fixture(scope="module")
+def net() -> MonoResMatch:
+    model = build_model().eval()
+    load_recipe(model, head_bias=4.0)
+    return model
+
+
+def test_recipe_reproduces_weight_sums(golden: dict[str, np.ndarray]) -> None:
+    weights = recipe_weights(1000, 4.0)
+    sums = np.array([np.abs(w.astype(np.float64)).sum() for w in weights.values()], dtype=np.float32)
+    np.testing.assert_array_equal(sums, golden["recipe_weight_abs_sum"])
+
+
+def test_forward_matches_tf_graph(net: MonoResMatch, golden: dict[str, np.ndarray]) -> None:
+    with torch.no_grad():
+        image = nchw(golden["input"])
+        feats = net.stem(image)
+        out = net(image)
+    assert max_diff(feats.f1, golden["conv1"]) <= FEATURE_TOL
+    assert max_diff(feats.f2, golden["conv2"]) <= FEATURE_TOL
+    assert max_diff(feats.f0, golden["up_conv12"]) <= FEATURE_TOL
+    for s in range(7):
+        assert max_diff(out.initial[s], golden[f"disp{s}"]) <= DISP_TOL, f"disp{s}"
+    for s in range(3):
+        assert max_diff(out.refined[s], golden[f"r_res{s}"]) <= DISP_TOL, f"r_res{s}"
+
+
+def test_refinement_intermediates_match(net: MonoResMatch, golden: dict[str, np.ndarray]) -> None:
+    """Fed the golden stem features and initial disparities, the warps are bit-exact (golden README)."""
+    feats = StemFeatures(f0=nchw(golden["up_conv12"]), f1=nchw(golden["conv1"]), f2=nchw(golden["conv2"]))
+    disps = tuple(nchw(golden[f"disp{s}"]) for s in range(7))
+    ref = net.refinement
+    with torch.no_grad():
+        warped = ref.warped_inputs(feats, disps[0], disps[1])
+        c_a = ref.c_conv1a(feats.f1)
+        c_b = ref.c_conv1b(warped.conv1b)
+        corr = correlation_1d(c_a, c_b, 20)
+        refined = ref(feats, disps)
+    assert max_diff(warped.conv1b, golden["conv1b"]) == 0.0
+    assert max_diff(warped.e_l, golden["e_L"]) == 0.0
+    assert max_diff(c_a, golden["c_conv1a"]) <= FEATURE_TOL
+    assert max_diff(c_b, golden["c_conv1b"]) <= WARPED_TOL
+    assert max_diff(corr, golden["r_corr"]) <= FEATURE_TOL
+    for s in range(3):
+        assert max_diff(refined[s], golden[f"r_res{s}"]) <= 3e-5, f"r_res{s}"
+
+
+def test_head_relu_with_zero_head_bias(golden: dict[str, np.ndarray]) -> None:
+    """With HEAD_BIAS = 0 the heads' ReLU clips: catches a missing ReLU on the disparity heads."""
+    model = build_model().eval()
+    load_recipe(model, head_bias=0.0)
+    with torch.no_grad():
+        out = model(nchw(golden["input"]))
+    for s in range(7):
+        assert max_diff(out.initial[s], golden[f"headbias0_disp{s}"]) <= DISP_TOL, f"disp{s}"
+    for s in range(3):
+        assert max_diff(out.refined[s], golden[f"headbias0_r_res{s}"]) <= DISP_TOL, f"r_res{s}"
