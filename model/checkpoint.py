@@ -33,7 +33,9 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot be used: missing, unreadable, or not matching the network (one-line reason)."""
 
 
-def save_checkpoint(path: Path, model: nn.Module, config: ModelConfig, *, step: int = 0, **extra: Any) -> None:
+def save_checkpoint(
+    path: Path, model: nn.Module, config: ModelConfig, *, step: int = 0, **extra: Any
+) -> None:
     """Atomically write `model`'s weights, its config, the step and any `extra` entries to `path`."""
     payload: dict[str, Any] = {
         "format": FORMAT,
@@ -93,11 +95,17 @@ def check_state_dict(model: nn.Module, state: dict[str, torch.Tensor], source: s
     )
     problems = []
     if missing:
-        problems.append(f"missing {len(missing)} ({', '.join(missing[:5])}{', ...' if len(missing) > 5 else ''})")
+        problems.append(
+            f"missing {len(missing)} ({', '.join(missing[:5])}{', ...' if len(missing) > 5 else ''})"
+        )
     if unexpected:
-        problems.append(f"unexpected {len(unexpected)} ({', '.join(unexpected[:5])}{', ...' if len(unexpected) > 5 else ''})")
+        problems.append(
+            f"unexpected {len(unexpected)} ({', '.join(unexpected[:5])}{', ...' if len(unexpected) > 5 else ''})"
+        )
     if misshaped:
-        problems.append(f"mis-shaped {len(misshaped)} ({'; '.join(misshaped[:3])}{'; ...' if len(misshaped) > 3 else ''})")
+        problems.append(
+            f"mis-shaped {len(misshaped)} ({'; '.join(misshaped[:3])}{'; ...' if len(misshaped) > 3 else ''})"
+        )
     if problems:
         raise CheckpointError(f"{source} does not match the network: " + "; ".join(problems))
 

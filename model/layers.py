@@ -36,7 +36,12 @@ def xavier_normal_tf_(weight: Tensor, fan_in: int, fan_out: int) -> None:
     """`tf.contrib.layers.xavier_initializer_conv2d(uniform=False)`: a normal truncated at 2 sigma with
     std = sqrt(1.3 * 2 / (fan_in + fan_out)) (1.3 compensates for the truncation)."""
     std = math.sqrt(1.3 * 2.0 / (fan_in + fan_out))
-    nn.init.trunc_normal_(weight, mean=0.0, std=std, a=-2.0 * std, b=2.0 * std)
+    # Inverse-CDF sampling of the truncated normal: one pass, unlike torch's rejection-based trunc_normal_
+    # (which redraws whole tensors and takes seconds for the 9.4 M-weight conv6_1).
+    cdf_lo = 0.5 * (1.0 + math.erf(-2.0 / math.sqrt(2.0)))
+    with torch.no_grad():
+        weight.uniform_(2.0 * cdf_lo - 1.0, 1.0 - 2.0 * cdf_lo).erfinv_().mul_(std * math.sqrt(2.0))
+        weight.clamp_(-2.0 * std, 2.0 * std)
 
 
 class ConvReLU(nn.Conv2d):
@@ -51,6 +56,7 @@ class ConvReLU(nn.Conv2d):
         self.tf_pad = (before, after, before, after)  # F.pad order: (left, right, top, bottom)
         k2 = kernel_size * kernel_size
         xavier_normal_tf_(self.weight, k2 * in_channels, k2 * out_channels)
+        assert self.bias is not None
         nn.init.zeros_(self.bias)
 
     def forward(self, x: Tensor) -> Tensor:
@@ -71,6 +77,7 @@ class DeconvReLU(nn.ConvTranspose2d):
         )
         k2 = kernel_size * kernel_size
         xavier_normal_tf_(self.weight, k2 * out_channels, k2 * in_channels)
+        assert self.bias is not None
         nn.init.zeros_(self.bias)
 
     def forward(self, x: Tensor) -> Tensor:  # type: ignore[override]
@@ -83,8 +90,10 @@ def _sample_horizontal(img: Tensor, x_px: Tensor) -> Tensor:
     Follows the reference sampler step by step: corners floor(x) and floor(x)+1 clamped to [0, W-1], weights
     from the *clamped* corners (so they cancel to 0 outside [0, W-1)), and the y weights of an integer row,
     which are 1 except in the last row where both clamp to H-1 and give 0.
+    Positions and weights are float32 even under bf16/fp16 autocast: bf16 cannot hold column indices > 256.
     """
     _, channels, height, width = img.shape
+    x_px = x_px.float()
     x0 = torch.floor(x_px)
     x0_safe = x0.clamp(0, width - 1)
     x1_safe = (x0 + 1).clamp(0, width - 1)
@@ -92,7 +101,7 @@ def _sample_horizontal(img: Tensor, x_px: Tensor) -> Tensor:
     wt_x1 = x_px - x0_safe
     idx0 = x0_safe.long().expand(-1, channels, -1, -1)
     idx1 = x1_safe.long().expand(-1, channels, -1, -1)
-    out = wt_x0 * torch.gather(img, 3, idx0) + wt_x1 * torch.gather(img, 3, idx1)
+    out = (wt_x0 * torch.gather(img, 3, idx0) + wt_x1 * torch.gather(img, 3, idx1)).to(img.dtype)
     # wt_y0 = y1_safe - y is 1 for y < H-1 and 0 in the last row (y1 clamps to H-1 = y).
     rows = torch.arange(height, device=img.device).view(1, 1, height, 1)
     return out * (rows < height - 1).to(out.dtype)
@@ -101,19 +110,19 @@ def _sample_horizontal(img: Tensor, x_px: Tensor) -> Tensor:
 def _columns(disp_px: Tensor) -> Tensor:
     """Column index j as float, broadcastable against (B, 1, H, W)."""
     width = disp_px.shape[-1]
-    return torch.arange(width, device=disp_px.device, dtype=disp_px.dtype).view(1, 1, 1, width)
+    return torch.arange(width, device=disp_px.device, dtype=torch.float32).view(1, 1, 1, width)
 
 
 def warp_left(img: Tensor, disp_px: Tensor) -> Tensor:
     """`generate_image_left`: img sampled at (x - d, y). img (B, C, H, W), disp_px (B, 1, H, W) in pixels
     of img's resolution. Reconstructs the left view from the right image when d >= 0."""
-    return _sample_horizontal(img, _columns(disp_px) - disp_px)
+    return _sample_horizontal(img, _columns(disp_px) - disp_px.float())
 
 
 def warp_right(img: Tensor, disp_px: Tensor) -> Tensor:
     """`generate_image_right`: img sampled at (x + d, y). img (B, C, H, W), disp_px (B, 1, H, W) in pixels
     of img's resolution. Reconstructs the right view from the left image when d >= 0."""
-    return _sample_horizontal(img, _columns(disp_px) - (-disp_px))
+    return _sample_horizontal(img, _columns(disp_px) - (-disp_px.float()))
 
 
 def correlation_1d(x: Tensor, y: Tensor, max_disp: int = 20) -> Tensor:
