@@ -60,7 +60,9 @@ class DisparityRefinement(nn.Module):
         e_l = torch.abs(features.f0 - warp_left(synth_right_f0, disp0_px[:, 0:1]))
         return RefinementInputs(conv1b=conv1b, e_l=e_l)
 
-    def forward(self, features: StemFeatures, initial_px: tuple[Tensor, ...]) -> tuple[Tensor, Tensor, Tensor]:
+    def forward(
+        self, features: StemFeatures, initial_px: tuple[Tensor, ...]
+    ) -> tuple[Tensor, Tensor, Tensor]:
         disp0, disp1, disp2 = initial_px[0], initial_px[1], initial_px[2]
         warped = self.warped_inputs(features, disp0, disp1)
         r_conv0 = self.r_conv0(torch.cat([warped.e_l, disp0, features.f0], dim=1))  # (B, 32, H, W)
@@ -71,7 +73,9 @@ class DisparityRefinement(nn.Module):
         r_conv1_1 = self.r_conv1_1(torch.cat([corr, r_conv1], dim=1))  # (B, 64, H/2, W/2)
         r_conv2_1 = self.r_conv2_1(self.r_conv2(r_conv1_1))  # (B, 128, H/4, W/4)
         r_res2 = self.r_res2(torch.cat([r_conv2_1, disp2], dim=1))  # (B, 1, H/4, W/4) px@2
-        r_iconv1 = self.r_iconv1(torch.cat([self.r_upconv1(r_conv2_1), self.upres2(r_res2), r_conv1_1], dim=1))
+        r_iconv1 = self.r_iconv1(
+            torch.cat([self.r_upconv1(r_conv2_1), self.upres2(r_res2), r_conv1_1], dim=1)
+        )
         r_res1 = self.r_res1(torch.cat([r_iconv1, disp1], dim=1))  # (B, 1, H/2, W/2) px@1
         r_iconv0 = self.r_iconv0(torch.cat([self.r_upconv0(r_iconv1), self.upres1(r_res1), r_conv0], dim=1))
         r_res0 = self.r_res0(torch.cat([r_iconv0, disp0], dim=1))  # (B, 1, H, W) px@0
