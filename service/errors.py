@@ -1,0 +1,70 @@
+"""Domain exceptions of the depth service; HTTP-free (their status codes are assigned in `service.handlers`).
+
+Each carries a one-line, user-facing `detail`. Codec errors (`ImageError`) are shared with `mrm-predict`.
+"""
+
+from __future__ import annotations
+
+
+class ServiceError(Exception):
+    """Base of every expected failure; `detail` is safe to show to the client."""
+
+    def __init__(self, detail: str) -> None:
+        super().__init__(detail)
+        self.detail = detail
+
+
+class ImageError(ServiceError):
+    """The uploaded bytes cannot be used as an image."""
+
+
+class EmptyImageError(ImageError):
+    """No bytes at all."""
+
+
+class UnsupportedImageError(ImageError):
+    """Not an image in a supported format (text, HTML, an unknown format, an unsupported pixel mode)."""
+
+
+class CorruptImageError(ImageError):
+    """A supported format whose data is broken or truncated."""
+
+
+class ImageTooLargeError(ImageError):
+    """More pixels than `max_pixels` (read from the header, before any decoding)."""
+
+
+class ImageTooSmallError(ImageError):
+    """A side shorter than the minimum the network can use."""
+
+
+class BodyTooLargeError(ServiceError):
+    """The request body is longer than `max_upload_bytes`."""
+
+
+class BadRequestError(ServiceError):
+    """A well-formed HTTP request the service cannot use (missing multipart field, wrong content type)."""
+
+
+class UnsupportedContentTypeError(ServiceError):
+    """The request's Content-Type is neither `image/*` nor `multipart/form-data`."""
+
+
+class ModelNotReadyError(ServiceError):
+    """The model is still loading or warming up, or failed to load."""
+
+
+class QueueFullError(ServiceError):
+    """Every inference slot and queue place is taken; retry after `retry_after_s` seconds."""
+
+    def __init__(self, detail: str, retry_after_s: int) -> None:
+        super().__init__(detail)
+        self.retry_after_s = retry_after_s
+
+
+class InferenceTimeoutError(ServiceError):
+    """Waiting for a slot plus the inference took longer than `timeout_s`."""
+
+
+class ModelLoadError(ServiceError):
+    """The ONNX file is missing, unreadable, or does not follow the model contract."""

@@ -1,0 +1,109 @@
+"""Prometheus metrics of one app: requests by route and status, latencies, queue depth, inferences in flight.
+
+Each app owns its registry (so several apps in one process, as in tests, do not collide). The request
+middleware is pure ASGI and labels by route template (`/v1/depth`), never by an arbitrary raw path, so
+unknown paths cannot blow up the label set.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Collection
+
+from prometheus_client import (
+    CONTENT_TYPE_LATEST,
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    generate_latest,
+)
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+_LATENCY_BUCKETS_S = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0)
+UNMATCHED_ROUTE = "<unmatched>"
+
+
+class ServiceMetrics:
+    """The service's collectors, in a registry of their own."""
+
+    content_type = CONTENT_TYPE_LATEST
+
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry()
+        self.requests = Counter(
+            "mrm_http_requests",
+            "HTTP requests answered, by route template, method and status code",
+            ["route", "method", "status"],
+            registry=self.registry,
+        )
+        self.request_latency = Histogram(
+            "mrm_http_request_duration_seconds",
+            "Time from request start to the end of the response, by route template",
+            ["route"],
+            buckets=_LATENCY_BUCKETS_S,
+            registry=self.registry,
+        )
+        self.inference_latency = Histogram(
+            "mrm_inference_duration_seconds",
+            "Time one onnxruntime run takes (without queueing, decoding or encoding)",
+            buckets=_LATENCY_BUCKETS_S,
+            registry=self.registry,
+        )
+        self.queue_depth = Gauge(
+            "mrm_queue_depth", "Requests waiting for an inference slot", registry=self.registry
+        )
+        self.in_flight = Gauge("mrm_inferences_in_flight", "Inferences running now", registry=self.registry)
+        self.ready = Gauge(
+            "mrm_model_ready", "1 once the model is loaded and warmed up", registry=self.registry
+        )
+
+    def watch_queue(self, waiting: Callable[[], float], running: Callable[[], float]) -> None:
+        """Read queue depth and in-flight count from the limiter at scrape time."""
+        self.queue_depth.set_function(waiting)
+        self.in_flight.set_function(running)
+
+    def render(self) -> bytes:
+        """The registry in the Prometheus text format."""
+        return generate_latest(self.registry)
+
+
+def route_template(scope: Scope, static_paths: Collection[str]) -> str:
+    """The path template of the route that handled `scope`.
+
+    A request answered before routing (the body limit's early 413) has no route yet: it is labelled with
+    its path when that is one of the app's `static_paths`, else UNMATCHED_ROUTE.
+    """
+    path = getattr(scope.get("route"), "path", None)
+    if isinstance(path, str):
+        return path
+    return scope["path"] if scope["path"] in static_paths else UNMATCHED_ROUTE
+
+
+class MetricsMiddleware:
+    """Counts every HTTP response (including those other middleware answer early) and times it."""
+
+    def __init__(self, app: ASGIApp, metrics: ServiceMetrics, static_paths: Collection[str]) -> None:
+        self.app = app
+        self.metrics = metrics
+        self.static_paths = static_paths
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        start = time.perf_counter()
+        status = 500  # what the client sees if the app raises before answering
+
+        async def send_recording_status(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = int(message["status"])
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_recording_status)
+        finally:
+            route = route_template(scope, self.static_paths)
+            self.metrics.requests.labels(route=route, method=scope["method"], status=str(status)).inc()
+            self.metrics.request_latency.labels(route=route).observe(time.perf_counter() - start)

@@ -1,0 +1,40 @@
+"""What a depth map holds: disparity in pixels of the input image, or metric depth derived from it."""
+
+from __future__ import annotations
+
+from enum import Enum
+
+import numpy as np
+
+
+class Quantity(str, Enum):
+    """The quantity a response carries."""
+
+    DISPARITY = "disparity"
+    DEPTH = "depth"
+
+    @property
+    def unit(self) -> str:
+        """`px` for disparity (pixels of the input image), `m` for depth."""
+        return "px" if self is Quantity.DISPARITY else "m"
+
+
+def default_focal_px(focal_ratio: float, width_px: int) -> float:
+    """The focal length assumed when the client gives none: the training focal ratio times the image width."""
+    return focal_ratio * width_px
+
+
+def disparity_to_depth(disp_px: np.ndarray, focal_px: float, baseline_m: float) -> np.ndarray:
+    """depth_m = focal_px * baseline_m / disp_px (float32); 0 = invalid where disp_px is not finite, > 0."""
+    disp = np.asarray(disp_px, dtype=np.float32)
+    valid = np.isfinite(disp) & (disp > 0)
+    depth_m = np.zeros_like(disp)
+    np.divide(np.float32(focal_px * baseline_m), disp, out=depth_m, where=valid)
+    return depth_m
+
+
+def to_quantity(disp_px: np.ndarray, quantity: Quantity, focal_px: float, baseline_m: float) -> np.ndarray:
+    """The (H, W) float32 map of `quantity` from a disparity map in pixels of the same image."""
+    if quantity is Quantity.DEPTH:
+        return disparity_to_depth(disp_px, focal_px, baseline_m)
+    return np.asarray(disp_px, dtype=np.float32)

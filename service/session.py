@@ -1,0 +1,277 @@
+"""The one onnxruntime session of the service: provider choice, threads, model contract, warm-up.
+
+Model contract (written by `export.onnx_export`): input `image` uint8 (N, H, W, 3) RGB with dynamic N/H/W,
+output `disparity` float32 (N, H, W) in pixels of the input image; every pre/post-processing step is in the
+graph. `metadata_props` carry the `mrm.*` keys parsed into `ModelInfo`.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+import numpy as np
+import onnxruntime as ort
+
+from service.errors import ModelLoadError
+from service.settings import Provider
+
+log = logging.getLogger(__name__)
+
+INPUT_NAME = "image"
+OUTPUT_NAME = "disparity"
+CPU_EP = "CPUExecutionProvider"
+OPENVINO_EP = "OpenVINOExecutionProvider"
+_PROVIDER_NAMES = {"cpu": CPU_EP, "openvino": OPENVINO_EP}
+UNTRAINED_WARNING = "untrained model (mrm.trained=false): random weights, the depth it returns is meaningless"
+REQUIRED_METADATA = (
+    "mrm.version",
+    "mrm.trained",
+    "mrm.checkpoint_sha256",
+    "mrm.net_height",
+    "mrm.net_width",
+    "mrm.flip",
+    "mrm.train_baseline_m",
+    "mrm.train_focal_ratio",
+    "mrm.opset",
+)
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What the ONNX file says about itself (its `mrm.*` metadata)."""
+
+    version: str
+    trained: bool
+    checkpoint_sha256: str
+    net_height: int
+    net_width: int
+    flip: bool
+    train_baseline_m: float
+    train_focal_ratio: float
+    opset: int
+    metadata: Mapping[str, str] = field(default_factory=dict)
+
+    @property
+    def warning(self) -> str | None:
+        """What clients are told about an untrained model (None for a trained one)."""
+        return None if self.trained else UNTRAINED_WARNING
+
+    @property
+    def model_id(self) -> str:
+        """`monoresmatch-<version>-<first 12 hex digits of the checkpoint sha256, or 'untrained'>`."""
+        digest = self.checkpoint_sha256[:12] if self.checkpoint_sha256 else "untrained"
+        return f"monoresmatch-{self.version}-{digest}"
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    """How to run the model.
+
+    `provider`: `auto` tries OpenVINO first and falls back to the plain CPU provider when it is absent or fails
+    to load or to run the warm-up; `openvino` fails instead of falling back. `threads`: intra-op threads of
+    either provider, 0 = the cores available. `openvino_options`: OpenVINO EP provider options on top of
+    device_type=CPU and num_of_threads. `session_config`: onnxruntime session config entries
+    (`SessionOptions.add_session_config_entry`, e.g. `session.intra_op.allow_spinning`).
+    """
+
+    provider: Provider = "auto"
+    threads: int = 0
+    openvino_options: Mapping[str, str] = field(default_factory=dict)
+    session_config: Mapping[str, str] = field(default_factory=dict)
+
+
+def available_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask: honours containers pinned to cores)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def _parse_bool(key: str, value: str) -> bool:
+    if value.lower() not in ("true", "false"):
+        raise ModelLoadError(f"metadata {key}={value!r} is not 'true' or 'false'")
+    return value.lower() == "true"
+
+
+def _parse_number(key: str, value: str, kind: type[int] | type[float]) -> Any:
+    try:
+        number = kind(value)
+    except ValueError as exc:
+        expected = "an integer" if kind is int else "a number"
+        raise ModelLoadError(f"metadata {key}={value!r} is not {expected}") from exc
+    if number <= 0:
+        raise ModelLoadError(f"metadata {key}={value!r} must be positive")
+    return number
+
+
+def parse_metadata(props: Mapping[str, str]) -> ModelInfo:
+    """`mrm.*` metadata_props -> ModelInfo; ModelLoadError naming every missing key or the first bad value."""
+    missing = [key for key in REQUIRED_METADATA if key not in props]
+    if missing:
+        raise ModelLoadError(f"model metadata lacks {', '.join(missing)} (not a monoResMatch export?)")
+    return ModelInfo(
+        version=props["mrm.version"],
+        trained=_parse_bool("mrm.trained", props["mrm.trained"]),
+        checkpoint_sha256=props["mrm.checkpoint_sha256"],
+        net_height=_parse_number("mrm.net_height", props["mrm.net_height"], int),
+        net_width=_parse_number("mrm.net_width", props["mrm.net_width"], int),
+        flip=_parse_bool("mrm.flip", props["mrm.flip"]),
+        train_baseline_m=_parse_number("mrm.train_baseline_m", props["mrm.train_baseline_m"], float),
+        train_focal_ratio=_parse_number("mrm.train_focal_ratio", props["mrm.train_focal_ratio"], float),
+        opset=_parse_number("mrm.opset", props["mrm.opset"], int),
+        metadata=MappingProxyType(dict(props)),
+    )
+
+
+def _check_io(session: ort.InferenceSession) -> None:
+    """ModelLoadError unless the graph has the contract's one uint8 rank-4 input and float rank-3 output."""
+    inputs = {node.name: node for node in session.get_inputs()}
+    outputs = {node.name: node for node in session.get_outputs()}
+    image, disparity = inputs.get(INPUT_NAME), outputs.get(OUTPUT_NAME)
+    if image is None or len(inputs) != 1:
+        raise ModelLoadError(f"model inputs are {sorted(inputs)}; expected exactly [{INPUT_NAME!r}]")
+    if disparity is None:
+        raise ModelLoadError(f"model outputs are {sorted(outputs)}; expected {OUTPUT_NAME!r}")
+    if image.type != "tensor(uint8)" or len(image.shape) != 4 or image.shape[3] != 3:
+        raise ModelLoadError(
+            f"input {INPUT_NAME!r} is {image.type} {image.shape}; expected uint8 (N, H, W, 3)"
+        )
+    if disparity.type != "tensor(float)" or len(disparity.shape) != 3:
+        raise ModelLoadError(
+            f"output {OUTPUT_NAME!r} is {disparity.type} {disparity.shape}; expected float32 (N, H, W)"
+        )
+
+
+class DepthSession:
+    """One onnxruntime session of a monoResMatch export. `predict` may be called from several threads."""
+
+    def __init__(self, session: ort.InferenceSession, info: ModelInfo, path: Path, threads: int) -> None:
+        self._session = session
+        self.info = info
+        self.path = path
+        self.threads = threads
+        self.providers: tuple[str, ...] = tuple(session.get_providers())
+
+    @property
+    def ort_session(self) -> ort.InferenceSession:
+        """The underlying onnxruntime session (for benchmarks and profiling)."""
+        return self._session
+
+    @property
+    def provider(self) -> str:
+        """The execution provider the graph runs on first (the others take nodes it cannot run)."""
+        return self.providers[0]
+
+    def predict(self, image_rgb: np.ndarray) -> np.ndarray:
+        """(H, W, 3) uint8 RGB -> (H, W) float32 disparity in pixels of that image."""
+        return self.predict_batch(image_rgb[None])[0]
+
+    def predict_batch(self, images_rgb: np.ndarray) -> np.ndarray:
+        """(N, H, W, 3) uint8 RGB -> (N, H, W) float32 disparity in pixels of those images."""
+        if images_rgb.dtype != np.uint8 or images_rgb.ndim != 4 or images_rgb.shape[3] != 3:
+            raise ValueError(f"expected uint8 (N, H, W, 3), got {images_rgb.dtype} {images_rgb.shape}")
+        (disp_px,) = self._session.run([OUTPUT_NAME], {INPUT_NAME: np.ascontiguousarray(images_rgb)})
+        if disp_px.shape != images_rgb.shape[:3]:
+            raise RuntimeError(
+                f"model returned {OUTPUT_NAME} of shape {disp_px.shape} for {images_rgb.shape}"
+            )
+        return np.asarray(disp_px, dtype=np.float32)
+
+    def warm_up(self, runs: int) -> float:
+        """Run `runs` inferences on a fixed random image at the network size; returns the seconds taken."""
+        start = time.perf_counter()
+        rng = np.random.default_rng(0)
+        image = rng.integers(0, 256, size=(self.info.net_height, self.info.net_width, 3), dtype=np.uint8)
+        for _ in range(runs):
+            self.predict(image)
+        return time.perf_counter() - start
+
+
+def _candidates(provider: Provider) -> list[str]:
+    """Execution providers to try, in order, for a `provider` setting."""
+    available = ort.get_available_providers()
+    if provider == "auto":
+        return [CPU_EP] if OPENVINO_EP not in available else [OPENVINO_EP, CPU_EP]
+    name = _PROVIDER_NAMES[provider]
+    if name not in available:
+        raise ModelLoadError(f"provider {provider!r} requested but onnxruntime offers only {available}")
+    return [name]
+
+
+def _create(path: Path, provider: str, threads: int, config: SessionConfig) -> ort.InferenceSession:
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    for key, value in config.session_config.items():
+        options.add_session_config_entry(key, value)
+    providers: Sequence[str | tuple[str, dict[str, str]]]
+    if provider == OPENVINO_EP:
+        ov_options = {"device_type": "CPU", "num_of_threads": str(threads), **config.openvino_options}
+        providers = [(OPENVINO_EP, ov_options), CPU_EP]
+    else:
+        providers = [CPU_EP]
+    session = ort.InferenceSession(str(path), sess_options=options, providers=providers)
+    if provider not in session.get_providers():
+        # onnxruntime only logs a warning when a provider fails to start (bad options, missing libraries).
+        raise RuntimeError(
+            f"{provider} did not initialise (see onnxruntime's log above); providers {providers}"
+        )
+    return session
+
+
+def _open(path: Path, provider: str, threads: int, config: SessionConfig, warmup_runs: int) -> DepthSession:
+    start = time.perf_counter()
+    session = _create(path, provider, threads, config)
+    _check_io(session)
+    info = parse_metadata(session.get_modelmeta().custom_metadata_map)
+    depth_session = DepthSession(session, info, path, threads)
+    warm_s = depth_session.warm_up(warmup_runs)
+    log.info(
+        "loaded %s (%s) on %s, %d threads, in %.2f s (warm-up: %d runs, %.2f s)",
+        path,
+        info.model_id,
+        depth_session.provider,
+        threads,
+        time.perf_counter() - start,
+        warmup_runs,
+        warm_s,
+    )
+    return depth_session
+
+
+def load_session(path: Path, config: SessionConfig, warmup_runs: int = 0) -> DepthSession:
+    """Open `path` with the configured provider, check the model contract, warm up `warmup_runs` times.
+
+    Raises ModelLoadError with a one-line reason: missing file, not ONNX, contract or metadata violated, or
+    no provider could load and run it. Logs a warning when the model is untrained.
+    """
+    if not path.is_file():
+        raise ModelLoadError(f"model file not found: {path}")
+    threads = config.threads or available_cores()
+    failures: list[str] = []
+    for provider in _candidates(config.provider):
+        try:
+            depth_session = _open(path, provider, threads, config, warmup_runs)
+        except ModelLoadError:
+            raise
+        except Exception as exc:  # onnxruntime raises its own exception types (Fail, InvalidProtobuf, ...)
+            failures.append(f"{provider}: {exc}")
+            log.warning("could not load %s with %s: %s", path, provider, exc)
+            continue
+        if not depth_session.info.trained:
+            log.warning(
+                "model %s is UNTRAINED (mrm.trained=false): its depth is meaningless",
+                depth_session.info.model_id,
+            )
+        return depth_session
+    raise ModelLoadError(f"onnxruntime could not load {path}: {'; '.join(failures)}")

@@ -1,0 +1,55 @@
+"""Service settings, read from the environment (prefix `MRM_`) and overridable by `mrm-serve` flags.
+
+Every field is an environment variable: `model_path` is `MRM_MODEL_PATH`, `max_pixels` `MRM_MAX_PIXELS`...
+Dict fields take JSON (`MRM_OPENVINO_OPTIONS='{"precision": "ACCURACY"}'`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+Provider = Literal["auto", "cpu", "openvino"]
+
+MIB = 1024 * 1024
+
+
+class Settings(BaseSettings):
+    """Everything the service is configured with; immutable once built."""
+
+    model_config = SettingsConfigDict(env_prefix="MRM_", frozen=True, protected_namespaces=(), extra="ignore")
+
+    model_path: Annotated[Path, Field(description="the exported ONNX model")] = Path(
+        "/models/monoresmatch.onnx"
+    )
+    host: Annotated[str, Field(description="bind address (the Docker image sets 0.0.0.0)")] = "127.0.0.1"
+    port: Annotated[int, Field(ge=0, le=65535, description="bind port")] = 8000
+    threads: Annotated[int, Field(ge=0, description="onnxruntime threads; 0 = the cores available")] = 0
+    provider: Annotated[
+        Provider, Field(description="auto = OpenVINO when it loads and runs, else the plain CPU provider")
+    ] = "auto"
+    openvino_options: Annotated[
+        dict[str, str],
+        Field(description="extra OpenVINO EP options (precision, num_streams, cache_dir, load_config, ...)"),
+    ] = {}
+    session_config: Annotated[
+        dict[str, str],
+        Field(description="onnxruntime session config entries (session.intra_op.allow_spinning, ...)"),
+    ] = {}
+    max_upload_bytes: Annotated[int, Field(gt=0, description="largest accepted request body, bytes")] = (
+        20 * MIB
+    )
+    max_pixels: Annotated[
+        int, Field(gt=0, description="largest accepted image, width x height, read from its header")
+    ] = 40_000_000
+    max_concurrency: Annotated[int, Field(ge=1, description="inferences run at once on the one session")] = 1
+    queue_size: Annotated[int, Field(ge=0, description="requests admitted beyond those running")] = 8
+    timeout_s: Annotated[float, Field(gt=0, description="slot wait + inference limit (504), s")] = 30.0
+    warmup_runs: Annotated[int, Field(ge=0, description="inferences at the network size before ready")] = 1
+    shutdown_timeout_s: Annotated[
+        float, Field(gt=0, description="on SIGTERM, how long in-flight requests may take to finish, s")
+    ] = 30.0
+    log_level: Literal["debug", "info", "warning", "error"] = "info"

@@ -1,0 +1,158 @@
+"""The session module on a real export: contract checks, metadata, providers, threads, predictions."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+
+from service.errors import ModelLoadError
+from service.session import (
+    CPU_EP,
+    OPENVINO_EP,
+    DepthSession,
+    SessionConfig,
+    available_cores,
+    load_session,
+    parse_metadata,
+)
+from tests.service.conftest import NET_SIZE, ReferenceDisparities, Variant
+
+HAS_OPENVINO = OPENVINO_EP in ort.get_available_providers()
+
+
+def _rewrite(model_path: Path, out: Path, edit: object) -> Path:
+    model = onnx.load(str(model_path))
+    edit(model)  # type: ignore[operator]
+    onnx.save(model, str(out))
+    return out
+
+
+@pytest.fixture(scope="module")
+def cpu_session(model_path: Path) -> DepthSession:
+    return load_session(model_path, SessionConfig(provider="cpu"))
+
+
+def test_metadata_of_the_export(cpu_session: DepthSession) -> None:
+    info = cpu_session.info
+    assert (info.net_height, info.net_width) == NET_SIZE
+    assert info.flip is True and info.trained is False
+    assert info.train_baseline_m > 0 and 0 < info.train_focal_ratio < 5
+    assert info.opset >= 17
+    assert info.model_id.startswith(f"monoresmatch-{info.version}-")
+    assert set(info.metadata) >= {"mrm.version", "mrm.trained", "mrm.net_height"}
+
+
+def test_predict_matches_plain_onnxruntime(
+    cpu_session: DepthSession, reference: ReferenceDisparities, variants: dict[str, Variant]
+) -> None:
+    for name in ("kitti.png", "small_64x20.png", "kitti_exif6.png"):
+        rgb = variants[name].expected_rgb
+        disp_px = cpu_session.predict(np.ascontiguousarray(rgb))
+        assert disp_px.shape == rgb.shape[:2] and disp_px.dtype == np.float32
+        np.testing.assert_allclose(disp_px, reference[name])
+
+
+def test_predict_rejects_wrong_arrays(cpu_session: DepthSession) -> None:
+    with pytest.raises(ValueError, match="uint8"):
+        cpu_session.predict(np.zeros((32, 32, 3), np.float32))
+    with pytest.raises(ValueError, match=r"\(N, H, W, 3\)"):
+        cpu_session.predict(np.zeros((32, 32, 4), np.uint8))
+
+
+def test_session_config_entries_reach_onnxruntime(model_path: Path) -> None:
+    config = SessionConfig(provider="cpu", session_config={"session.intra_op.allow_spinning": "0"})
+    options = load_session(model_path, config).ort_session.get_session_options()
+    assert options.get_session_config_entry("session.intra_op.allow_spinning") == "0"
+    assert options.intra_op_num_threads == available_cores()
+
+
+def test_cpu_provider_with_threads_defaulting_to_the_cores(
+    model_path: Path, cpu_session: DepthSession
+) -> None:
+    assert cpu_session.providers == (CPU_EP,)
+    assert cpu_session.threads == available_cores()
+    assert load_session(model_path, SessionConfig(provider="cpu", threads=1)).threads == 1
+
+
+@pytest.mark.skipif(not HAS_OPENVINO, reason="this onnxruntime build has no OpenVINO execution provider")
+def test_auto_prefers_openvino_and_agrees_with_cpu(
+    model_path: Path, variants: dict[str, Variant], reference: ReferenceDisparities
+) -> None:
+    auto = load_session(model_path, SessionConfig(provider="auto"), warmup_runs=1)
+    assert auto.provider == OPENVINO_EP
+    cpu = reference["kitti.png"]
+    ov = auto.predict(variants["kitti.png"].expected_rgb)
+    # OpenVINO may run in bf16 on AMX CPUs: agreement within a few percent of the disparity range.
+    assert np.abs(ov - cpu).mean() <= 0.03 * (np.abs(cpu).mean() + 1e-3)
+
+
+@pytest.mark.skipif(not HAS_OPENVINO, reason="this onnxruntime build has no OpenVINO execution provider")
+def test_auto_falls_back_to_cpu_when_openvino_fails(model_path: Path) -> None:
+    broken = SessionConfig(provider="auto", openvino_options={"precision": "NOT-A-PRECISION"})
+    assert load_session(model_path, broken).providers == (CPU_EP,)
+    strict = SessionConfig(provider="openvino", openvino_options={"precision": "NOT-A-PRECISION"})
+    with pytest.raises(ModelLoadError, match="OpenVINOExecutionProvider did not initialise"):
+        load_session(model_path, strict)
+
+
+def test_missing_file(tmp_path: Path) -> None:
+    with pytest.raises(ModelLoadError, match="model file not found"):
+        load_session(tmp_path / "absent.onnx", SessionConfig())
+
+
+def test_not_an_onnx_file(tmp_path: Path) -> None:
+    path = tmp_path / "garbage.onnx"
+    path.write_bytes(b"this is not a protobuf" * 10)
+    with pytest.raises(ModelLoadError, match="onnxruntime could not load"):
+        load_session(path, SessionConfig(provider="cpu"))
+
+
+def test_missing_metadata_is_named(model_path: Path, tmp_path: Path) -> None:
+    def drop(model: onnx.ModelProto) -> None:
+        kept = [p for p in model.metadata_props if p.key not in ("mrm.trained", "mrm.flip")]
+        del model.metadata_props[:]
+        model.metadata_props.extend(kept)
+
+    path = _rewrite(model_path, tmp_path / "no_meta.onnx", drop)
+    with pytest.raises(ModelLoadError, match=r"lacks mrm\.trained, mrm\.flip"):
+        load_session(path, SessionConfig(provider="cpu"))
+
+
+def test_wrong_input_name_is_rejected(model_path: Path, tmp_path: Path) -> None:
+    def rename(model: onnx.ModelProto) -> None:
+        model.graph.input[0].name = "pixels"
+        for node in model.graph.node:
+            node.input[:] = ["pixels" if name == "image" else name for name in node.input]
+
+    path = _rewrite(model_path, tmp_path / "renamed.onnx", rename)
+    with pytest.raises(ModelLoadError, match=r"inputs are \['pixels'\]"):
+        load_session(path, SessionConfig(provider="cpu"))
+
+
+@pytest.mark.parametrize(
+    ("props", "message"),
+    [
+        ({"mrm.trained": "yes"}, "not 'true' or 'false'"),
+        ({"mrm.net_height": "abc"}, "not an integer"),
+        ({"mrm.train_baseline_m": "-0.5"}, "must be positive"),
+    ],
+)
+def test_bad_metadata_values(props: dict[str, str], message: str) -> None:
+    base = {
+        "mrm.version": "1",
+        "mrm.trained": "true",
+        "mrm.checkpoint_sha256": "ab" * 32,
+        "mrm.net_height": "128",
+        "mrm.net_width": "256",
+        "mrm.flip": "false",
+        "mrm.train_baseline_m": "0.54",
+        "mrm.train_focal_ratio": "0.58",
+        "mrm.opset": "17",
+    }
+    assert parse_metadata(base).model_id == "monoresmatch-1-abababababab"
+    with pytest.raises(ModelLoadError, match=message):
+        parse_metadata({**base, **props})
