@@ -99,8 +99,10 @@ def _sample_horizontal(img: Tensor, x_px: Tensor) -> Tensor:
     x1_safe = (x0 + 1).clamp(0, width - 1)
     wt_x0 = x1_safe - x_px
     wt_x1 = x_px - x0_safe
-    idx0 = x0_safe.long().expand(-1, channels, -1, -1)
-    idx1 = x1_safe.long().expand(-1, channels, -1, -1)
+    # A NaN disparity must give a NaN output (so the training loop sees a non-finite loss), not an
+    # out-of-range gather: NaN corners index column 0 while their NaN weights keep the output NaN.
+    idx0 = torch.where(x0_safe == x0_safe, x0_safe, 0.0).long().expand(-1, channels, -1, -1)
+    idx1 = torch.where(x1_safe == x1_safe, x1_safe, 0.0).long().expand(-1, channels, -1, -1)
     out = (wt_x0 * torch.gather(img, 3, idx0) + wt_x1 * torch.gather(img, 3, idx1)).to(img.dtype)
     # wt_y0 = y1_safe - y is 1 for y < H-1 and 0 in the last row (y1 clamps to H-1 = y).
     rows = torch.arange(height, device=img.device).view(1, 1, height, 1)

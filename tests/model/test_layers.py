@@ -321,3 +321,12 @@ def test_warp_under_bf16_autocast_keeps_float32_positions() -> None:
         got = warp_right(img.bfloat16(), disp.bfloat16())
     assert got.dtype == torch.bfloat16
     torch.testing.assert_close(got.float(), expected, atol=2e-2, rtol=2e-2)
+
+
+def test_warp_of_nan_disparity_is_nan_not_an_index_error() -> None:
+    img = torch.rand(1, 2, 3, 8)
+    disp = torch.zeros(1, 1, 3, 8)
+    disp[0, 0, 0, 3] = float("nan")
+    out = warp_left(img, disp)
+    assert torch.isnan(out[0, :, 0, 3]).all()
+    assert torch.isfinite(out[0, :, 1:]).all()
