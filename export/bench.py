@@ -1,0 +1,799 @@
+"""`mrm-bench`: latency of an exported monoResMatch graph on this CPU, measured against its bf16 FLOP floor.
+
+The same ONNX graph (input `image` uint8 (N, H, W, 3), output `disparity` float32 (N, H, W)) is run on one real
+frame (KITTI 2015 000046_10, 1242x375, unless `--image`) through every configuration asked for:
+
+- `cpu-fp32`: onnxruntime's CPU execution provider (the reference of every error figure);
+- `openvino-fp32` / `openvino-bf16`: the OpenVINO execution provider on its CPU device with the OpenVINO
+  inference precision hint f32 / bf16 (AMX on this CPU), set through the EP's `load_config`;
+- `cpu-int8`, `openvino-int8`, `openvino-int8-bf16`: a static QDQ int8 model (`--model-int8`) on the CPU EP,
+  on OpenVINO with the non-quantized ops in f32, and on OpenVINO with them in bf16;
+
+each with every thread count of `--threads` and with the flip-averaging model (`--model`) and the single-pass
+model (`--model-noflip`) when given. `http` starts a real `mrm-serve` on 127.0.0.1 (default settings: the
+service picks its provider) with the flip model and POSTs the frame as a JPEG with httpx; its cold start is the
+time from process start to `/readyz` 200.
+
+Each figure: `--warmup` untimed runs (the first one's time is reported, OpenVINO compiles there), then
+`--runs` timed runs; median and p95 (nearest rank) in seconds.
+
+The FLOP floor, measured in the same run: FLOPs of the network pass (torch.utils.flop_counter at the model's net
+size; 2 passes with flip) divided by the rate of a bf16 GEMM on this machine (torch matmul of two n x n bf16
+matrices, median of several runs, for each thread count). Every figure is also given as a ratio to that floor.
+The error of a configuration is mean |d - d_ref| / mean |d_ref| against `cpu-fp32` of the same flip variant at
+the largest thread count (the issue's "mean relative"), with the largest |d - d_ref| in px beside it.
+
+This is a shared machine: the 1-minute load average and the share of the cores the process got while timing
+(its CPU time / (wall time x threads)) are reported with each figure, so contended figures can be told apart.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import math
+import os
+import platform
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from model.cli_common import CliError, OneLineArgumentParser
+
+PROG = "mrm-bench"
+INPUT_NAME = "image"
+OUTPUT_NAME = "disparity"
+CPU_EP = "CPUExecutionProvider"
+OPENVINO_EP = "OpenVINOExecutionProvider"
+DATA_DIR = Path(__file__).resolve().parents[2] / "shared" / "data"
+DEFAULT_IMAGE = DATA_DIR / "kitti2015_stereo_sample" / "training" / "image_2" / "000046_10.png"
+
+#: name -> (execution provider, OpenVINO inference precision hint or None, needs the int8 model)
+ENGINE_CONFIGS: dict[str, tuple[str, str | None, bool]] = {
+    "cpu-fp32": (CPU_EP, None, False),
+    "openvino-fp32": (OPENVINO_EP, "f32", False),
+    "openvino-bf16": (OPENVINO_EP, "bf16", False),
+    "cpu-int8": (CPU_EP, None, True),
+    "openvino-int8": (OPENVINO_EP, "f32", True),
+    "openvino-int8-bf16": (OPENVINO_EP, "bf16", True),
+}
+HTTP_CONFIG = "http"
+ALL_CONFIGS = (*ENGINE_CONFIGS, HTTP_CONFIG)
+REFERENCE_CONFIG = "cpu-fp32"
+
+
+@dataclass(frozen=True)
+class Timing:
+    """Wall-clock seconds of the timed runs, and what else was measured while they ran."""
+
+    samples_s: tuple[float, ...]
+    first_s: float  # the first (untimed warm-up) run; includes OpenVINO's compilation for the input shape
+    cpu_share: float  # process CPU time / (wall time x threads) over the timed runs; ~1 when uncontended
+    load_avg_1m: float  # os.getloadavg()[0] after the runs
+
+    @property
+    def median_s(self) -> float:
+        return float(np.median(self.samples_s))
+
+    @property
+    def p95_s(self) -> float:
+        return percentile(self.samples_s, 95.0)
+
+
+@dataclass(frozen=True)
+class Result:
+    """One configuration on one model. `error` is set (and the figures are None) when it could not run."""
+
+    config: str
+    provider: str
+    precision: str
+    threads: int
+    flip: bool
+    model: str
+    load_s: float | None = None
+    timing: Timing | None = None
+    floor_s: float | None = None
+    rel_err: float | None = None
+    max_abs_err_px: float | None = None
+    error: str | None = None  # why it did not run (status "failed" or "skipped")
+    status: str = "ok"  # "ok", "failed" (it should have run) or "skipped" (not available here)
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def median_s(self) -> float | None:
+        return None if self.timing is None else self.timing.median_s
+
+    @property
+    def p95_s(self) -> float | None:
+        return None if self.timing is None else self.timing.p95_s
+
+    @property
+    def ratio_to_floor(self) -> float | None:
+        """median / floor: how far from the bf16 FLOP floor of the same work (1.0 = at the floor)."""
+        if self.median_s is None or not self.floor_s:
+            return None
+        return self.median_s / self.floor_s
+
+    def to_dict(self) -> dict[str, Any]:
+        out = asdict(self)
+        out["median_s"] = self.median_s
+        out["p95_s"] = self.p95_s
+        out["ratio_to_floor"] = self.ratio_to_floor
+        return out
+
+
+@dataclass(frozen=True)
+class Floor:
+    """The bf16 GEMM rate per thread count and the FLOPs of one network pass."""
+
+    gflop_per_pass: float
+    net_size: tuple[int, int]
+    gemm_size: int
+    gemm_tflops: Mapping[int, float]  # threads -> median TFLOP/s
+    gemm_samples_s: Mapping[int, tuple[float, ...]]
+
+    def seconds(self, flip: bool, threads: int) -> float:
+        """2 x GFLOP (flip) or 1 x GFLOP at the bf16 GEMM rate of `threads`."""
+        passes = 2 if flip else 1
+        return passes * self.gflop_per_pass * 1e9 / (self.gemm_tflops[threads] * 1e12)
+
+
+@dataclass(frozen=True)
+class Report:
+    command: str
+    machine: Mapping[str, Any]
+    image: str
+    image_size: tuple[int, int]  # (width, height)
+    floor: Floor
+    results: tuple[Result, ...]
+
+    def to_dict(self) -> dict[str, Any]:
+        floor = asdict(self.floor)
+        floor["floor_s"] = {
+            f"{'flip' if flip else 'noflip'}-t{t}": self.floor.seconds(flip, t)
+            for t in self.floor.gemm_tflops
+            for flip in (True, False)
+        }
+        return {
+            "command": self.command,
+            "machine": dict(self.machine),
+            "image": self.image,
+            "image_size": list(self.image_size),
+            "floor": floor,
+            "results": [r.to_dict() for r in self.results],
+        }
+
+
+def percentile(samples: Sequence[float], q: float) -> float:
+    """Nearest-rank percentile (q in (0, 100]) of a non-empty sample: an observed value, never interpolated."""
+    if not samples:
+        raise ValueError("percentile of an empty sample")
+    ordered = sorted(samples)
+    rank = max(1, math.ceil(q / 100.0 * len(ordered)))
+    return float(ordered[rank - 1])
+
+
+def relative_error(disp_px: np.ndarray, ref_px: np.ndarray) -> tuple[float, float]:
+    """(mean |d - ref| / mean |ref|, max |d - ref| in px); shapes must match."""
+    if disp_px.shape != ref_px.shape:
+        raise ValueError(f"disparity shape {disp_px.shape} != reference shape {ref_px.shape}")
+    diff = np.abs(disp_px.astype(np.float64) - ref_px.astype(np.float64))
+    scale = float(np.abs(ref_px.astype(np.float64)).mean())
+    mean_diff = float(diff.mean())
+    rel = mean_diff / scale if scale > 0 else (0.0 if mean_diff == 0 else math.inf)
+    return rel, float(diff.max())
+
+
+def time_runs(run: Callable[[], Any], warmup: int, runs: int, threads: int) -> tuple[Timing, Any]:
+    """`warmup` untimed calls (at least one), then `runs` timed calls; returns the timing and the last output."""
+    start = time.perf_counter()
+    out = run()
+    first_s = time.perf_counter() - start
+    for _ in range(warmup - 1):
+        out = run()
+    samples = []
+    cpu0, wall0 = time.process_time(), time.perf_counter()
+    for _ in range(runs):
+        start = time.perf_counter()
+        out = run()
+        samples.append(time.perf_counter() - start)
+    cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
+    share = cpu / (wall * threads) if wall > 0 else 0.0
+    return Timing(tuple(samples), first_s, share, os.getloadavg()[0]), out
+
+
+# ----------------------------------------------------------------------------------------------- the floor
+
+
+def network_gflop(net_size: tuple[int, int]) -> float:
+    """GFLOP (torch.utils.flop_counter: 2 per multiply-add) of one network pass at `net_size`, on the meta
+    device (shapes only, nothing computed)."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from model.network import build_model
+
+    with torch.device("meta"):
+        net = build_model().eval()
+        image = torch.empty(1, 3, *net_size)
+    with FlopCounterMode(display=False) as counter, torch.no_grad():
+        net(image)
+    return counter.get_total_flops() / 1e9
+
+
+def bf16_gemm_rate(threads: int, size: int, runs: int) -> tuple[float, tuple[float, ...]]:
+    """Median TFLOP/s of a (size x size) @ (size x size) bf16 torch matmul on `threads` threads (2 size^3 FLOP
+    each), after two untimed runs; and the seconds of each timed run."""
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        generator = torch.Generator().manual_seed(0)
+        a = torch.randn(size, size, generator=generator).to(torch.bfloat16)
+        b = torch.randn(size, size, generator=generator).to(torch.bfloat16)
+        for _ in range(2):
+            torch.matmul(a, b)
+        samples = []
+        for _ in range(runs):
+            start = time.perf_counter()
+            torch.matmul(a, b)
+            samples.append(time.perf_counter() - start)
+    finally:
+        torch.set_num_threads(previous)
+    median = float(np.median(samples))
+    return 2.0 * size**3 / median / 1e12, tuple(samples)
+
+
+def measure_floor(net_size: tuple[int, int], threads: Sequence[int], gemm_size: int, gemm_runs: int) -> Floor:
+    rates: dict[int, float] = {}
+    samples: dict[int, tuple[float, ...]] = {}
+    for t in sorted(set(threads)):
+        rates[t], samples[t] = bf16_gemm_rate(t, gemm_size, gemm_runs)
+    return Floor(network_gflop(net_size), net_size, gemm_size, rates, samples)
+
+
+# ------------------------------------------------------------------------------------------- the sessions
+
+
+def provider_options(provider: str, precision_hint: str | None, threads: int) -> dict[str, str]:
+    """The OpenVINO EP options of a configuration (empty for the CPU EP).
+
+    The EP's own `precision` option only offers FP32/ACCURACY on CPU; bf16 (and f32, explicitly) is set with
+    the OpenVINO property INFERENCE_PRECISION_HINT through `load_config`.
+    """
+    if provider != OPENVINO_EP:
+        return {}
+    options = {"device_type": "CPU", "num_of_threads": str(threads)}
+    if precision_hint is not None:
+        options["load_config"] = json.dumps({"CPU": {"INFERENCE_PRECISION_HINT": precision_hint}})
+    return options
+
+
+def make_session(model: Path, provider: str, precision_hint: str | None, threads: int) -> Any:
+    """An onnxruntime session running the graph on `provider` (the CPU EP takes what OpenVINO cannot)."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.log_severity_level = 3
+    providers: list[Any] = [CPU_EP]
+    if provider == OPENVINO_EP:
+        providers = [(OPENVINO_EP, provider_options(provider, precision_hint, threads)), CPU_EP]
+    session = ort.InferenceSession(str(model), options, providers=providers)
+    if session.get_providers()[0] != provider:
+        raise RuntimeError(f"{provider} did not start (onnxruntime runs {session.get_providers()})")
+    return session
+
+
+def model_net_size(model: Path) -> tuple[tuple[int, int], bool]:
+    """((net_h, net_w), flip) from the model's `mrm.*` metadata."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.log_severity_level = 3
+    meta = ort.InferenceSession(str(model), options, providers=[CPU_EP]).get_modelmeta().custom_metadata_map
+    try:
+        size = (int(meta["mrm.net_height"]), int(meta["mrm.net_width"]))
+        flip = meta["mrm.flip"].lower() == "true"
+    except (KeyError, ValueError) as exc:
+        raise CliError(f"{model}: no valid mrm.net_height/net_width/flip metadata ({exc})") from None
+    return size, flip
+
+
+def run_engine(
+    name: str,
+    model: Path,
+    flip: bool,
+    threads: int,
+    image: np.ndarray,
+    reference: np.ndarray | None,
+    floor: Floor,
+    warmup: int,
+    runs: int,
+) -> tuple[Result, np.ndarray | None]:
+    """Time configuration `name` on `model`; returns the result and the disparity it produced."""
+    provider, hint, _ = ENGINE_CONFIGS[name]
+    base = Result(name, provider, name.split("-", 1)[1], threads, flip, str(model))
+    try:
+        start = time.perf_counter()
+        session = make_session(model, provider, hint, threads)
+        load_s = time.perf_counter() - start
+        feed = {INPUT_NAME: image[None]}
+        timing, (disp,) = time_runs(lambda: session.run([OUTPUT_NAME], feed), warmup, runs, threads)
+        disp = np.asarray(disp)
+        if disp.shape != (1, *image.shape[:2]):
+            raise RuntimeError(f"{OUTPUT_NAME} has shape {disp.shape}, expected {(1, *image.shape[:2])}")
+    except Exception as exc:  # onnxruntime raises its own exception types (Fail, RuntimeException, ...)
+        return replace(base, error=one_line(exc), status="failed"), None
+    disp_px = disp[0]
+    rel, max_abs = relative_error(disp_px, reference if reference is not None else disp_px)
+    result = replace(
+        base,
+        load_s=load_s,
+        timing=timing,
+        floor_s=floor.seconds(flip, threads),
+        rel_err=rel,
+        max_abs_err_px=max_abs,
+    )
+    return result, disp_px
+
+
+def one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= 300 else text[:297] + "..."
+
+
+# ---------------------------------------------------------------------------------------------- HTTP path
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def console_script(name: str) -> str | None:
+    """The path of console script `name`: beside this interpreter (a venv's bin) first, then on PATH."""
+    beside = Path(sys.executable).with_name(name)
+    if beside.is_file() and os.access(beside, os.X_OK):
+        return str(beside)
+    return shutil.which(name)
+
+
+def jpeg_bytes(image: np.ndarray, quality: int = 95) -> bytes:
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    Image.fromarray(image).save(buffer, format="JPEG", quality=quality)
+    return buffer.getvalue()
+
+
+def decode_rgb(data: bytes) -> np.ndarray:
+    """Pillow's decode of an encoded image as (H, W, 3) uint8 RGB (as the service decodes an upload)."""
+    from PIL import Image
+
+    with Image.open(io.BytesIO(data)) as img:
+        return np.ascontiguousarray(np.asarray(img.convert("RGB"), dtype=np.uint8))
+
+
+@contextmanager
+def serving(model: Path, port: int, env: Mapping[str, str], ready_timeout_s: float) -> Iterator[float]:
+    """Run `mrm-serve --model model` on 127.0.0.1:`port`; yields the cold start (process start to `/readyz` 200,
+    s); SIGTERM and wait on exit. Its log goes to this process's stderr."""
+    import httpx
+
+    exe = console_script("mrm-serve")
+    if exe is None:
+        raise RuntimeError("mrm-serve is not installed (pip install -e '.[serve]')")
+    start = time.perf_counter()
+    proc = subprocess.Popen(
+        [exe, "--model", str(model), "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"],
+        env={**os.environ, **env},
+        stdout=subprocess.DEVNULL,
+    )
+    try:
+        url = f"http://127.0.0.1:{port}/readyz"
+        while True:
+            if proc.poll() is not None:
+                raise RuntimeError(f"mrm-serve exited with status {proc.returncode} before it was ready")
+            try:
+                if httpx.get(url, timeout=2.0).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            if time.perf_counter() - start > ready_timeout_s:
+                raise RuntimeError(f"mrm-serve not ready after {ready_timeout_s:.0f} s")
+            time.sleep(0.1)
+        yield time.perf_counter() - start
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+def run_http(
+    model: Path,
+    flip: bool,
+    jpeg: bytes,
+    reference: np.ndarray | None,
+    floor: Floor,
+    threads: int,
+    warmup: int,
+    runs: int,
+    ready_timeout_s: float,
+) -> Result:
+    """POST /v1/depth?format=npy (raw JPEG body) to a fresh `mrm-serve`; the latency is the client's."""
+    import httpx
+
+    base = Result(HTTP_CONFIG, "?", "service default", threads, flip, str(model))
+    try:
+        port = free_port()
+        with serving(model, port, {}, ready_timeout_s) as cold_start_s, httpx.Client(timeout=600.0) as client:
+            info = client.get(f"http://127.0.0.1:{port}/v1/model").json()
+            url = f"http://127.0.0.1:{port}/v1/depth"
+            headers = {"content-type": "image/jpeg"}
+            inference_ms: list[float] = []
+
+            def post() -> bytes:
+                response = client.post(url, params={"format": "npy"}, content=jpeg, headers=headers)
+                response.raise_for_status()
+                inference_ms.append(float(response.headers.get("x-mrm-inference-ms", "nan")))
+                return response.content
+
+            timing, body = time_runs(post, warmup, runs, threads)
+    except Exception as exc:  # startup, transport and HTTP errors all end this configuration
+        return replace(base, error=one_line(exc), status="failed")
+    disp_px = np.load(io.BytesIO(body))
+    if reference is not None and disp_px.shape != reference.shape:
+        return replace(
+            base, error=f"response has shape {disp_px.shape}, expected {reference.shape}", status="failed"
+        )
+    rel, max_abs = relative_error(disp_px, reference if reference is not None else disp_px)
+    server_ms = inference_ms[-runs:] if runs else inference_ms
+    return replace(
+        base,
+        provider=str(info.get("provider", "?")),
+        load_s=cold_start_s,
+        timing=timing,
+        floor_s=floor.seconds(flip, threads),
+        rel_err=rel,
+        max_abs_err_px=max_abs,
+        extra={
+            "cold_start_s": cold_start_s,
+            "server_threads": info.get("threads"),
+            "server_inference_median_s": float(np.median(server_ms)) / 1e3 if server_ms else None,
+        },
+    )
+
+
+# -------------------------------------------------------------------------------------------- the models
+
+
+def export_random(folder: Path, net_size: str | None, calibration_dir: Path | None) -> dict[str, Path]:
+    """`mrm-export --random-init` into `folder`: flip and no-flip models, and int8 ones with a calibration
+    folder. Returns {"flip": ..., "noflip": ..., ["int8", "int8-noflip"]}."""
+    exe = console_script("mrm-export")
+    if exe is None:
+        raise CliError("mrm-export is not installed (pip install -e '.[export]')")
+    jobs: dict[str, list[str]] = {"flip": [], "noflip": ["--no-flip"]}
+    if calibration_dir is not None:
+        quant = ["--quantize", "int8", "--calibration-dir", str(calibration_dir)]
+        jobs["int8"] = quant
+        jobs["int8-noflip"] = ["--no-flip", *quant]
+    models = {}
+    for key, flags in jobs.items():
+        output = folder / f"monoresmatch-random-{key}.onnx"
+        command = [exe, "--random-init", "--output", str(output), *flags]
+        if net_size:
+            command += ["--net-size", net_size]
+        sys.stderr.write(f"{PROG}: {' '.join(command)}\n")
+        if subprocess.run(command, stdout=sys.stderr).returncode != 0:
+            raise CliError(f"mrm-export failed for the {key} model")
+        models[key] = output
+    return models
+
+
+def read_image(path: Path) -> np.ndarray:
+    """(H, W, 3) uint8 RGB."""
+    if not path.is_file():
+        raise CliError(f"image not found: {path}")
+    return decode_rgb(path.read_bytes())
+
+
+# --------------------------------------------------------------------------------------------- the bench
+
+
+@dataclass(frozen=True)
+class Plan:
+    models: Mapping[str, Path]  # "flip" / "noflip" / "int8" / "int8-noflip" -> path
+    configs: tuple[str, ...]
+    threads: tuple[int, ...]
+    image_path: Path
+    warmup: int
+    runs: int
+    gemm_size: int
+    gemm_runs: int
+    ready_timeout_s: float
+
+
+def reference_disparity(model: Path, image: np.ndarray, threads: int) -> np.ndarray:
+    """The `cpu-fp32` disparity (H, W) of `image`: what every error figure is measured against."""
+    session = make_session(model, CPU_EP, None, threads)
+    (disp,) = session.run([OUTPUT_NAME], {INPUT_NAME: image[None]})
+    return np.asarray(disp)[0]
+
+
+def skipped(name: str, threads: int, flip: bool, reason: str) -> Result:
+    provider = ENGINE_CONFIGS[name][0] if name in ENGINE_CONFIGS else "?"
+    precision = name.split("-", 1)[1] if name in ENGINE_CONFIGS else "service default"
+    return Result(name, provider, precision, threads, flip, "-", error=reason, status="skipped")
+
+
+def run_bench(plan: Plan, command: str) -> Report:
+    """Measure the floor, then every (config, threads, flip) of `plan` for which a model was given."""
+    import onnxruntime as ort
+    from tqdm import tqdm
+
+    variants = [(flip, key) for flip, key in ((True, "flip"), (False, "noflip")) if key in plan.models]
+    if not variants:
+        raise CliError("no model to measure (give --model and/or --model-noflip, or --export-random)")
+    sizes = {model_net_size(plan.models[key])[0] for _, key in variants}
+    if len(sizes) != 1:
+        raise CliError(f"the models have different net sizes {sorted(sizes)}")
+    net_size = sizes.pop()
+    for flip, key in variants:
+        if model_net_size(plan.models[key])[1] != flip:
+            raise CliError(f"{plan.models[key]}: mrm.flip does not match its role ({key})")
+    image = read_image(plan.image_path)
+    jpeg = jpeg_bytes(image)
+    max_threads = max(plan.threads)
+    available = ort.get_available_providers()
+    floor = measure_floor(net_size, plan.threads, plan.gemm_size, plan.gemm_runs)
+
+    jobs = [
+        (flip, key, name, threads)
+        for flip, key in variants
+        for name in plan.configs
+        for threads in ((max_threads,) if name == HTTP_CONFIG else plan.threads)
+        if name != HTTP_CONFIG or flip
+    ]
+    results: list[Result] = []
+    references: dict[bool, np.ndarray] = {}
+    for flip, key, name, threads in tqdm(jobs, desc=PROG, unit="config", file=sys.stderr, disable=None):
+        fp32 = plan.models[key]
+        if flip not in references:
+            references[flip] = reference_disparity(fp32, image, max_threads)
+        if name == HTTP_CONFIG:
+            if console_script("mrm-serve") is None:
+                results.append(skipped(name, threads, flip, "mrm-serve is not installed"))
+                continue
+            http_ref = reference_disparity(fp32, decode_rgb(jpeg), max_threads)
+            results.append(
+                run_http(
+                    fp32, flip, jpeg, http_ref, floor, threads, plan.warmup, plan.runs, plan.ready_timeout_s
+                )
+            )
+            continue
+        provider, _, needs_int8 = ENGINE_CONFIGS[name]
+        model = plan.models.get(("int8" if flip else "int8-noflip") if needs_int8 else key)
+        if provider not in available:
+            results.append(skipped(name, threads, flip, f"{provider} not available"))
+        elif model is None:
+            results.append(skipped(name, threads, flip, "no int8 model given"))
+        else:
+            result, _ = run_engine(
+                name, model, flip, threads, image, references[flip], floor, plan.warmup, plan.runs
+            )
+            results.append(result)
+    height, width = image.shape[:2]
+    return Report(command, machine_info(), str(plan.image_path), (width, height), floor, tuple(results))
+
+
+def machine_info() -> dict[str, Any]:
+    import onnxruntime as ort
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as handle:
+            for line in handle:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return {
+        "cpu": cpu,
+        "cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "onnxruntime": ort.__version__,
+        "providers": ort.get_available_providers(),
+        "python": platform.python_version(),
+        "load_avg_1m_at_end": os.getloadavg()[0],
+    }
+
+
+def _fmt(value: float | None, spec: str) -> str:
+    """`value` formatted with `spec` ("8.3f"), or a dash right-aligned to the same width when missing."""
+    if value is None:
+        return "-".rjust(int(spec.split(".")[0]))
+    return format(value, spec)
+
+
+def format_table(report: Report) -> str:
+    """The report as a plain-text table (seconds; ratio = median / bf16 FLOP floor of the same work)."""
+    floor = report.floor
+    m = report.machine
+    lines = [
+        f"$ {report.command}",
+        f"machine: {m['cpu']}, {m['cores']} cores; onnxruntime {m['onnxruntime']} ({', '.join(m['providers'])})",
+        f"image: {report.image} ({report.image_size[0]}x{report.image_size[1]})",
+        f"network: {floor.gflop_per_pass:.2f} GFLOP per pass at {floor.net_size[0]}x{floor.net_size[1]} "
+        "(torch.utils.flop_counter; x2 with flip)",
+    ]
+    for t, rate in sorted(floor.gemm_tflops.items()):
+        lines.append(
+            f"bf16 GEMM {floor.gemm_size}x{floor.gemm_size}, {t} thread(s): {rate:.3f} TFLOP/s (median) -> "
+            f"floor {floor.seconds(True, t):.3f} s flip, {floor.seconds(False, t):.3f} s single pass"
+        )
+    header = (
+        f"{'config':<19}{'thr':>4}{'flip':>5}{'load s':>8}{'first s':>9}{'p50 s':>8}{'p95 s':>8}"
+        f"{'floor s':>9}{'p50/flr':>8}{'rel err':>9}{'max|e| px':>10}{'cpu':>5}{'load':>6}  note"
+    )
+    lines += ["", header, "-" * len(header)]
+    for r in report.results:
+        timing = r.timing
+        note = r.error or ("" if r.config != HTTP_CONFIG else f"provider {r.provider}; load s = cold start")
+        lines.append(
+            f"{r.config:<19}{r.threads:>4}{'on' if r.flip else 'off':>5}{_fmt(r.load_s, '8.2f')}"
+            f"{_fmt(None if timing is None else timing.first_s, '9.3f')}{_fmt(r.median_s, '8.3f')}{_fmt(r.p95_s, '8.3f')}"
+            f"{_fmt(r.floor_s, '9.3f')}{_fmt(r.ratio_to_floor, '8.2f')}{_fmt(r.rel_err, '9.2e')}"
+            f"{_fmt(r.max_abs_err_px, '10.2e')}{_fmt(None if timing is None else timing.cpu_share, '5.2f')}"
+            f"{_fmt(None if timing is None else timing.load_avg_1m, '6.1f')}  {note}"
+        )
+    lines.append(
+        "rel err = mean|d - d_ref| / mean|d_ref| vs cpu-fp32 (same flip, most threads); cpu = CPU time / "
+        "(wall x threads) while timing (~1 uncontended); load = 1-min load average"
+    )
+    return "\n".join(lines) + "\n"
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
+    return value
+
+
+def _thread_list(text: str) -> tuple[int, ...]:
+    try:
+        values = tuple(sorted({int(part) for part in text.split(",") if part.strip()}))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated thread counts, got {text!r}") from None
+    if not values or values[0] <= 0:
+        raise argparse.ArgumentTypeError(f"thread counts must be positive, got {text!r}")
+    return values
+
+
+def _config_list(text: str) -> tuple[str, ...]:
+    names = tuple(dict.fromkeys(part.strip() for part in text.split(",") if part.strip()))
+    unknown = [n for n in names if n not in ALL_CONFIGS]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(
+            f"unknown config(s) {unknown or text!r}; choose from {', '.join(ALL_CONFIGS)}"
+        )
+    return names
+
+
+def build_parser() -> argparse.ArgumentParser:
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    parser = OneLineArgumentParser(
+        prog=PROG,
+        description="Latency of an exported monoResMatch graph per onnxruntime configuration and over HTTP, "
+        "against the bf16 FLOP floor measured in the same run.",
+    )
+    parser.add_argument("--model", type=Path, help="flip-averaging ONNX model (mrm-export default)")
+    parser.add_argument("--model-noflip", type=Path, help="single-pass ONNX model (mrm-export --no-flip)")
+    parser.add_argument("--model-int8", type=Path, help="int8 QDQ flip model (mrm-export --quantize int8)")
+    parser.add_argument("--model-int8-noflip", type=Path, help="int8 QDQ single-pass model")
+    parser.add_argument(
+        "--export-random",
+        action="store_true",
+        help="make the models with `mrm-export --random-init` in a temporary folder (untrained!)",
+    )
+    parser.add_argument("--net-size", help="HxW for --export-random (mrm-export's default otherwise)")
+    parser.add_argument(
+        "--calibration-dir", type=Path, help="with --export-random: also export int8 models calibrated on it"
+    )
+    parser.add_argument(
+        "--configs",
+        type=_config_list,
+        default=ALL_CONFIGS,
+        help=f"comma-separated subset of {','.join(ALL_CONFIGS)} (default: all)",
+    )
+    parser.add_argument(
+        "--threads",
+        type=_thread_list,
+        default=tuple(sorted({1, cores})),
+        help=f"comma-separated thread counts (default: 1,{cores})",
+    )
+    parser.add_argument(
+        "--image", type=Path, default=DEFAULT_IMAGE, help="frame to run (default: KITTI 1242x375)"
+    )
+    parser.add_argument("--runs", type=_positive_int, default=5, help="timed runs per configuration (5)")
+    parser.add_argument("--warmup", type=_positive_int, default=1, help="untimed runs first (1)")
+    parser.add_argument(
+        "--gemm-size", type=_positive_int, default=4096, help="n of the bf16 n x n GEMM (4096)"
+    )
+    parser.add_argument("--gemm-runs", type=_positive_int, default=5, help="timed GEMM runs (5)")
+    parser.add_argument(
+        "--ready-timeout-s", type=float, default=300.0, help="how long to wait for mrm-serve's /readyz (300)"
+    )
+    parser.add_argument("--json", action="store_true", help="print the report as JSON instead of the table")
+    parser.add_argument("--json-out", type=Path, help="also write the JSON report to this file")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the bench; 0 when every available configuration ran (unavailable ones are listed as skipped), 1 when
+    one failed or the bench could not start, 2 for bad arguments."""
+    args = build_parser().parse_args(argv)
+    command = " ".join([PROG, *(sys.argv[1:] if argv is None else argv)])
+    try:
+        with tempfile.TemporaryDirectory(prefix="mrm-bench-") as tmp:
+            models: dict[str, Path] = {}
+            if args.export_random:
+                models.update(export_random(Path(tmp), args.net_size, args.calibration_dir))
+            for key, path in (
+                ("flip", args.model),
+                ("noflip", args.model_noflip),
+                ("int8", args.model_int8),
+                ("int8-noflip", args.model_int8_noflip),
+            ):
+                if path is not None:
+                    if not Path(path).is_file():
+                        raise CliError(f"model not found: {path}")
+                    models[key] = Path(path)
+            plan = Plan(
+                models=models,
+                configs=args.configs,
+                threads=args.threads,
+                image_path=args.image,
+                warmup=args.warmup,
+                runs=args.runs,
+                gemm_size=args.gemm_size,
+                gemm_runs=args.gemm_runs,
+                ready_timeout_s=args.ready_timeout_s,
+            )
+            report = run_bench(plan, command)
+    except CliError as exc:
+        sys.stderr.write(f"{PROG}: error: {exc}\n")
+        return exc.exit_code
+    if args.json_out is not None:
+        args.json_out.write_text(json.dumps(report.to_dict(), indent=2) + "\n", encoding="utf-8")
+    if args.json:
+        sys.stdout.write(json.dumps(report.to_dict(), indent=2) + "\n")
+    else:
+        sys.stdout.write(format_table(report))
+    return 1 if any(r.status == "failed" for r in report.results) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

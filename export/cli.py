@@ -1,0 +1,150 @@
+"""`mrm-export`: write the verified ONNX graph of a monoResMatch checkpoint (optionally int8-quantized).
+
+    mrm-export --checkpoint CKPT --output model.onnx [--net-size 384x1280] [--no-flip] [--opset 17]
+    mrm-export --random-init [--seed 0] --output model.onnx ...      (untrained: smoke tests and demos)
+    ... --quantize int8 --calibration-dir DIR                         (int8 QDQ model at --output)
+
+Every export is verified (onnx.checker; onnxruntime vs PyTorch on real images); on a mismatch the figures are
+printed, nothing is written and the exit status is 1. Bad arguments exit 2, other failures 1 (one line each).
+The verification table and the int8 figures go to stdout; progress and warnings to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import tempfile
+from pathlib import Path
+
+from model.cli_common import CliError, OneLineArgumentParser, setup_logging
+
+PROG = "mrm-export"
+log = logging.getLogger(PROG)
+
+
+def net_size(text: str) -> tuple[int, int]:
+    """'384x1280' -> (384, 1280); both positive multiples of 64."""
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
+        raise argparse.ArgumentTypeError(f"net size must be HxW, e.g. 384x1280 (got {text!r})")
+    height, width = int(parts[0]), int(parts[1])
+    if height <= 0 or width <= 0 or height % 64 or width % 64:
+        raise argparse.ArgumentTypeError(f"net size must be positive multiples of 64 (got {height}x{width})")
+    return height, width
+
+
+def build_parser() -> OneLineArgumentParser:
+    parser = OneLineArgumentParser(
+        prog=PROG,
+        description="Export monoResMatch to ONNX: image uint8 (N,H,W,3) RGB -> disparity float32 (N,H,W) px, "
+        "with resize, flip averaging, post-processing and the W/net-width rescale inside the graph; "
+        "verified against PyTorch before anything is written.",
+    )
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--checkpoint", type=Path, help="monoResMatch checkpoint (.pt) to export")
+    source.add_argument(
+        "--random-init", action="store_true", help="export an UNTRAINED, seeded network (mrm.trained=false)"
+    )
+    parser.add_argument("--output", type=Path, required=True, help="ONNX file to write")
+    parser.add_argument("--seed", type=int, default=None, help="seed of --random-init (default 0)")
+    parser.add_argument(
+        "--net-size",
+        type=net_size,
+        default=(384, 1280),
+        metavar="HxW",
+        help="network input size (default 384x1280)",
+    )
+    parser.add_argument(
+        "--no-flip", action="store_true", help="single pass, no flip post-processing (half the work)"
+    )
+    parser.add_argument(
+        "--opset", type=int, default=17, help="ONNX opset, 17..20 (default 17; TorchScript exporter)"
+    )
+    parser.add_argument(
+        "--verify-images",
+        type=Path,
+        metavar="DIR",
+        help="verify on the images in DIR at their own sizes (default: real KITTI frames from ../shared/data "
+        "at 1242x375, 640x480 and 1920x1080)",
+    )
+    parser.add_argument(
+        "--quantize", choices=["int8"], help="write a static int8 (QDQ) model instead of fp32"
+    )
+    parser.add_argument(
+        "--calibration-dir", type=Path, metavar="DIR", help="real images to calibrate int8 on"
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    return parser
+
+
+def _run(args: argparse.Namespace) -> int:
+    from export.onnx_export import ExportError, VerificationError, export_model, format_cases, images_in
+    from model.checkpoint import CheckpointError
+
+    if args.random_init:
+        sys.stderr.write(
+            f"{PROG}: WARNING: exporting an UNTRAINED network (--random-init, seed {args.seed or 0}); "
+            "its disparities are meaningless (mrm.trained=false)\n"
+        )
+    output: Path = args.output
+    try:
+        verify_images = images_in(args.verify_images) if args.verify_images is not None else None
+        calibration = images_in(args.calibration_dir) if args.quantize else []
+        with tempfile.TemporaryDirectory(prefix=".mrm-export-", dir=_parent(output)) as work:
+            fp32_path = Path(work) / "fp32.onnx" if args.quantize else output
+            report = export_model(
+                fp32_path,
+                checkpoint=args.checkpoint,
+                net_size=args.net_size,
+                flip=not args.no_flip,
+                opset=args.opset,
+                seed=args.seed or 0,
+                verify_images=verify_images,
+            )
+            sys.stdout.write(format_cases(report.cases) + "\n")
+            if args.quantize:
+                from export.quantize import format_report, quantize_model
+
+                quantization = quantize_model(fp32_path, output, calibration)
+                sys.stdout.write(format_report(quantization) + "\n")
+    except VerificationError as exc:
+        sys.stdout.write(format_cases(exc.cases) + "\n")
+        raise CliError(str(exc)) from exc
+    except (CheckpointError, ExportError) as exc:
+        raise CliError(str(exc)) from exc
+    trained = "trained" if report.trained else "UNTRAINED"
+    sys.stdout.write(
+        f"wrote {output} ({trained}, net {report.net_size[0]}x{report.net_size[1]}, flip {report.flip}, "
+        f"opset {report.opset})\n"
+    )
+    return 0
+
+
+def _parent(output: Path) -> Path:
+    parent = output.resolve().parent
+    parent.mkdir(parents=True, exist_ok=True)
+    return parent
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.seed is not None and not args.random_init:
+        parser.error("--seed only applies to --random-init")
+    if bool(args.quantize) != (args.calibration_dir is not None):
+        parser.error("--quantize int8 and --calibration-dir DIR go together")
+    from export.onnx_export import MAX_OPSET, MIN_OPSET
+
+    if not MIN_OPSET <= args.opset <= MAX_OPSET:
+        parser.error(f"--opset must be in {MIN_OPSET}..{MAX_OPSET} (got {args.opset})")
+    setup_logging(args.verbose)
+    try:
+        return _run(args)
+    except CliError as exc:
+        sys.stderr.write(f"{PROG}: error: {exc}\n")
+        return exc.exit_code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,216 @@
+"""`mrm-bench` (export/bench.py): structure of its table and JSON, and that every derived figure comes from the
+measured numbers. A stand-in graph with the export's contract (uint8 (N, H, W, 3) -> float32 (N, H, W), `mrm.*`
+metadata for a 64x128 net) keeps this fast; the real graph's accuracy is tests/export/test_reduced_precision.py.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+from onnx import TensorProto, helper, numpy_helper
+
+from export import bench
+from tests.conftest import KITTI_LEFT
+
+NET_SIZE = (64, 128)
+#: torch.utils.flop_counter of the paper's network at 384x1280 (every layer scales with the area).
+GFLOP_384x1280 = 242.98712832
+
+
+def write_standin(path: Path, flip: bool) -> Path:
+    """disparity = 0.1 * mean over RGB + 1 (+ 0.5 with flip, so the two variants differ), with the metadata
+    `mrm-serve` requires."""
+    image = helper.make_tensor_value_info("image", TensorProto.UINT8, ["N", "H", "W", 3])
+    disparity = helper.make_tensor_value_info("disparity", TensorProto.FLOAT, ["N", "H", "W"])
+    inits = [
+        numpy_helper.from_array(np.array([3], np.int64), "axes"),
+        numpy_helper.from_array(np.array(0.1, np.float32), "scale"),
+        numpy_helper.from_array(np.array(1.5 if flip else 1.0, np.float32), "offset"),
+    ]
+    nodes = [
+        helper.make_node("Cast", ["image"], ["x"], to=TensorProto.FLOAT),
+        helper.make_node("ReduceMean", ["x", "axes"], ["m"], keepdims=0),
+        helper.make_node("Mul", ["m", "scale"], ["s"]),
+        helper.make_node("Add", ["s", "offset"], ["disparity"]),
+    ]
+    graph = helper.make_graph(nodes, "standin", [image], [disparity], inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)], ir_version=9)
+    metadata = {
+        "mrm.version": "0.0-test",
+        "mrm.trained": "false",
+        "mrm.checkpoint_sha256": "",
+        "mrm.net_height": str(NET_SIZE[0]),
+        "mrm.net_width": str(NET_SIZE[1]),
+        "mrm.flip": "true" if flip else "false",
+        "mrm.train_baseline_m": "0.54",
+        "mrm.train_focal_ratio": "0.58",
+        "mrm.opset": "18",
+    }
+    for key, value in metadata.items():
+        model.metadata_props.add(key=key, value=value)
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
+    return path
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    folder = tmp_path_factory.mktemp("bench")
+    return {
+        "flip": write_standin(folder / "flip.onnx", flip=True),
+        "noflip": write_standin(folder / "noflip.onnx", flip=False),
+    }
+
+
+FAST = ["--runs", "2", "--threads", "1,2", "--gemm-size", "128", "--gemm-runs", "2"]
+
+
+@pytest.fixture(scope="module")
+def report(models: dict[str, Path]) -> dict:
+    import contextlib
+    import io
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        status = bench.main(
+            [
+                "--model",
+                str(models["flip"]),
+                "--model-noflip",
+                str(models["noflip"]),
+                "--configs",
+                "cpu-fp32,openvino-bf16,cpu-int8",
+                "--json",
+                *FAST,
+            ]
+        )
+    assert status == 0
+    return json.loads(out.getvalue())
+
+
+def test_json_has_every_configuration_threads_and_flip(report: dict) -> None:
+    rows = {(r["config"], r["threads"], r["flip"]): r for r in report["results"]}
+    expected = {
+        (c, t, f) for c in ("cpu-fp32", "openvino-bf16", "cpu-int8") for t in (1, 2) for f in (True, False)
+    }
+    assert set(rows) == expected
+    for (config, _, _), row in rows.items():
+        if config == "cpu-int8":
+            assert row["status"] == "skipped" and row["error"] == "no int8 model given"
+            assert row["median_s"] is None and row["ratio_to_floor"] is None
+        elif config.startswith("openvino") and row["status"] == "skipped":
+            assert row["error"] == "OpenVINOExecutionProvider not available"
+        else:
+            assert row["status"] == "ok", row
+            assert len(row["timing"]["samples_s"]) == 2
+    assert report["image_size"] == [1242, 375]
+
+
+def test_derived_figures_come_from_the_measured_numbers(report: dict) -> None:
+    floor = report["floor"]
+    # The FLOP count at 64x128 is the 384x1280 count scaled by the area (all layers are convolutions).
+    assert floor["gflop_per_pass"] == pytest.approx(GFLOP_384x1280 * (64 * 128) / (384 * 1280), rel=1e-9)
+    for threads, samples in floor["gemm_samples_s"].items():
+        rate = 2 * 128**3 / float(np.median(samples)) / 1e12
+        assert floor["gemm_tflops"][threads] == pytest.approx(rate, rel=1e-12)
+    for row in report["results"]:
+        if row["status"] != "ok":
+            continue
+        samples = row["timing"]["samples_s"]
+        assert row["median_s"] == pytest.approx(float(np.median(samples)), rel=1e-12)
+        assert row["p95_s"] == max(samples)  # nearest rank of 2 samples
+        passes = 2 if row["flip"] else 1
+        rate = floor["gemm_tflops"][str(row["threads"])]
+        assert row["floor_s"] == pytest.approx(
+            passes * floor["gflop_per_pass"] * 1e9 / (rate * 1e12), rel=1e-12
+        )
+        assert row["ratio_to_floor"] == pytest.approx(row["median_s"] / row["floor_s"], rel=1e-12)
+        assert 0.0 <= row["timing"]["cpu_share"] <= 1.5
+
+
+def test_error_is_against_cpu_fp32_of_the_same_variant(report: dict) -> None:
+    for row in report["results"]:
+        if row["status"] != "ok":
+            continue
+        if row["config"] in ("cpu-fp32", "openvino-fp32"):
+            # mean RGB / 10 + offset in float32: the same on every engine to rounding
+            assert row["rel_err"] < 1e-6 and row["max_abs_err_px"] < 1e-4
+        else:  # bf16 keeps 8 significant bits: |error| <= 2^-8 of values around 10..27
+            assert row["rel_err"] < 2**-8
+            assert row["max_abs_err_px"] <= 27 * 2**-8
+
+
+def test_table_lists_the_floor_and_one_line_per_figure(models: dict[str, Path], capsys) -> None:
+    status = bench.main(["--model", str(models["flip"]), "--configs", "cpu-fp32", *FAST])
+    assert status == 0
+    text = capsys.readouterr().out
+    lines = text.splitlines()
+    assert lines[0].startswith("$ mrm-bench --model ")
+    assert any(line.startswith("network: 4.05 GFLOP per pass at 64x128") for line in lines)
+    assert sum(line.startswith("bf16 GEMM 128x128") for line in lines) == 2  # 1 and 2 threads
+    header = next(i for i, line in enumerate(lines) if line.startswith("config"))
+    for column in ("p50 s", "p95 s", "floor s", "p50/flr", "rel err"):
+        assert column in lines[header]
+    rows = [line.split() for line in lines[header + 2 :] if line.startswith("cpu-fp32")]
+    assert [(r[1], r[2]) for r in rows] == [("1", "on"), ("2", "on")]
+    for r in rows:
+        p50, flr, ratio = float(r[5]), float(r[7]), float(r[8])
+        assert ratio == pytest.approx(p50 / flr, rel=0.05, abs=0.01)  # printed with 3 and 2 decimals
+
+
+def test_http_path_runs_a_real_server(models: dict[str, Path]) -> None:
+    if bench.console_script("mrm-serve") is None:
+        pytest.skip("mrm-serve is not installed (pip install -e '.[serve]')")
+    result = bench.run_http(
+        models["flip"],
+        True,
+        bench.jpeg_bytes(bench.read_image(KITTI_LEFT)),
+        None,
+        bench.Floor(1.0, NET_SIZE, 128, {2: 1.0}, {2: (1.0,)}),
+        2,
+        1,
+        2,
+        120.0,
+    )
+    assert result.status == "ok", result.error
+    assert result.provider in ("CPUExecutionProvider", "OpenVINOExecutionProvider")
+    assert result.load_s is not None and result.load_s > 0  # the cold start
+    assert result.timing is not None and len(result.timing.samples_s) == 2
+    assert result.rel_err == 0.0  # compared with itself when no reference is given
+
+
+def test_percentile_is_nearest_rank() -> None:
+    samples = [float(v) for v in range(1, 21)]
+    assert bench.percentile(samples, 95) == 19.0
+    assert bench.percentile(samples, 50) == 10.0
+    assert bench.percentile([3.0, 1.0, 2.0], 95) == 3.0
+    with pytest.raises(ValueError):
+        bench.percentile([], 50)
+
+
+def test_relative_error_known_answer() -> None:
+    ref = np.array([[1.0, 3.0], [2.0, 2.0]], np.float32)  # mean |ref| = 2
+    disp = ref + np.array([[0.1, -0.3], [0.0, 0.2]], np.float32)  # mean |diff| = 0.15
+    rel, max_abs = bench.relative_error(disp, ref)
+    assert rel == pytest.approx(0.075, rel=1e-6)
+    assert max_abs == pytest.approx(0.3, rel=1e-6)
+    assert bench.relative_error(np.zeros(3), np.zeros(3)) == (0.0, 0.0)
+    assert math.isinf(bench.relative_error(np.ones(3), np.zeros(3))[0])
+
+
+def test_bad_arguments_exit_2_with_one_line(capsys) -> None:
+    with pytest.raises(SystemExit) as exc:
+        bench.main(["--configs", "cpu-fp64"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "unknown config" in err
+
+
+def test_missing_model_is_a_one_line_failure(tmp_path: Path, capsys) -> None:
+    assert bench.main(["--model", str(tmp_path / "absent.onnx")]) == 1
+    assert capsys.readouterr().err == f"mrm-bench: error: model not found: {tmp_path / 'absent.onnx'}\n"

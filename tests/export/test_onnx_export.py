@@ -1,0 +1,287 @@
+"""`export_model` / `mrm-export` on the real network at a small network size (64x128): contract, metadata,
+symmetry, the W/net_w rescale, odd sizes and batches, bad checkpoints, and failing verification."""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.metadata
+import math
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+
+import export.onnx_export as onnx_export
+from export.cli import main
+from export.onnx_export import KITTI_BASELINE_M, KITTI_FOCAL_RATIO, ExportReport, export_model, read_rgb
+from model.checkpoint import save_checkpoint
+from model.network import ModelConfig, build_model
+from tests.conftest import KITTI_LEFT
+
+NET_SIZE = (64, 128)
+HEADS = {f"disp{s}" for s in range(7)} | {"r_res0", "r_res1", "r_res2"}
+
+
+def he_init_network(seed: int = 1000) -> torch.nn.Module:
+    """The golden recipe's kind of random weights (He normal, small biases, head biases 4): unlike the reference
+    initialisation, which gives disparities of ~0.05 px, these give several px everywhere."""
+    net = build_model()
+    generator = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, module in net.named_modules():
+            if isinstance(module, torch.nn.Conv2d | torch.nn.ConvTranspose2d):
+                weight = module.weight
+                fan_in = (
+                    weight[0].numel()
+                    if isinstance(module, torch.nn.Conv2d)
+                    else weight.shape[0] * weight[0, 0].numel()
+                )
+                weight.copy_(torch.randn(weight.shape, generator=generator) * math.sqrt(2.0 / fan_in))
+                assert module.bias is not None
+                module.bias.copy_(torch.randn(module.bias.shape, generator=generator) * 0.01)
+                if name.rsplit(".", 1)[-1] in HEADS:
+                    module.bias.fill_(4.0)
+    return net
+
+
+def write_he_checkpoint(path: Path, **extra: object) -> Path:
+    save_checkpoint(path, he_init_network(), ModelConfig(), step=10, **extra)
+    return path
+
+
+def run(session: ort.InferenceSession, batch: np.ndarray) -> np.ndarray:
+    (disp,) = session.run(["disparity"], {"image": np.ascontiguousarray(batch)})
+    return disp
+
+
+@pytest.fixture(scope="module")
+def trained_export(tmp_path_factory: pytest.TempPathFactory) -> tuple[ExportReport, Path]:
+    """A checkpoint export (He-init weights marked trained, a train_config with its own camera), flip on."""
+    folder = tmp_path_factory.mktemp("export")
+    checkpoint = write_he_checkpoint(
+        folder / "he.pt", trained=True, train_config={"baseline_m": 0.3, "focal_ratio": 0.8, "steps": 5}
+    )
+    report = export_model(
+        folder / "model.onnx", checkpoint=checkpoint, net_size=NET_SIZE, verify_images=[KITTI_LEFT]
+    )
+    return report, checkpoint
+
+
+@pytest.fixture(scope="module")
+def session(trained_export: tuple[ExportReport, Path]) -> ort.InferenceSession:
+    return ort.InferenceSession(str(trained_export[0].output), providers=["CPUExecutionProvider"])
+
+
+def test_export_writes_a_verified_model_with_dynamic_uint8_interface(trained_export) -> None:
+    report, _ = trained_export
+    assert report.output.is_file() and report.cases
+    assert all(case.passed for case in report.cases)
+    assert report.max_abs_diff_px <= onnx_export.ABS_TOL_PX and report.max_rel_diff <= onnx_export.REL_TOL
+    assert min(case.max_abs_disp_px for case in report.cases) > 1.0  # a meaningful comparison, not of zeros
+    model = onnx.load(str(report.output), load_external_data=False)
+    assert [o.version for o in model.opset_import if o.domain in ("", "ai.onnx")] == [17]
+    (image,) = model.graph.input
+    (disparity,) = model.graph.output
+    assert (image.name, image.type.tensor_type.elem_type) == ("image", onnx.TensorProto.UINT8)
+    assert (disparity.name, disparity.type.tensor_type.elem_type) == ("disparity", onnx.TensorProto.FLOAT)
+    assert [d.dim_param or d.dim_value for d in image.type.tensor_type.shape.dim] == ["N", "H", "W", 3]
+    assert [d.dim_param for d in disparity.type.tensor_type.shape.dim] == ["N", "H", "W"]
+    assert not any(n.op_type == "Pad" and n.input[-1] == "" for n in model.graph.node)
+    assert not list(report.output.parent.glob(".*tmp*"))  # no temporary files left behind
+
+
+def test_metadata_of_a_checkpoint_export(trained_export) -> None:
+    report, checkpoint = trained_export
+    model = onnx.load(str(report.output), load_external_data=False)
+    meta = {p.key: p.value for p in model.metadata_props}
+    assert meta["mrm.version"] == importlib.metadata.version("monoresmatch")
+    assert meta["mrm.trained"] == "true"
+    assert meta["mrm.checkpoint_sha256"] == hashlib.sha256(checkpoint.read_bytes()).hexdigest()
+    assert (meta["mrm.net_height"], meta["mrm.net_width"]) == ("64", "128")
+    assert meta["mrm.flip"] == "true"
+    assert float(meta["mrm.train_baseline_m"]) == 0.3  # from the checkpoint's train_config
+    assert float(meta["mrm.train_focal_ratio"]) == 0.8
+    assert meta["mrm.opset"] == "17"
+    assert dict(report.metadata) == meta
+
+
+def test_mirror_symmetric_image_gives_mirror_symmetric_disparity(session) -> None:
+    """Exact for any weights: the blend masks are mirror images. Shown where the input resize is itself
+    symmetric: identity, exact 2x enlargement (nearest), antialiased shrinking (1920 and 333 wide)."""
+    half = read_rgb(KITTI_LEFT)[:, 300:621]
+    symmetric = np.concatenate([half, half[:, ::-1]], axis=1)  # (375, 642, 3)
+    for height, width in [(64, 128), (32, 64), (1080, 1920), (97, 333)]:
+        image = cv2.resize(symmetric, (width, height), interpolation=cv2.INTER_AREA)
+        image = np.concatenate([image[:, : width // 2], image[:, : width - width // 2][:, ::-1]], axis=1)
+        assert np.array_equal(image, image[:, ::-1])
+        disp = run(session, image[None])[0]
+        assert disp.shape == (height, width)
+        np.testing.assert_allclose(disp, disp[:, ::-1], rtol=1e-5, atol=1e-5 * np.abs(disp).max())
+
+
+def test_disparity_scales_with_the_input_width(session) -> None:
+    """The same scene at two widths: a 64x64 frame (nearest-enlarged to the 128-wide network input, i.e. each
+    column twice) and the same frame with every column duplicated (64x128, the network input itself). The
+    network sees identical pixels, so the narrow answer must be the wide one bilinear-halved and x 64/128."""
+    small = cv2.resize(read_rgb(KITTI_LEFT), (64, 64), interpolation=cv2.INTER_AREA)
+    wide = np.repeat(small, 2, axis=1)
+    narrow_disp = run(session, small[None])[0]
+    wide_disp = run(session, wide[None])[0]
+    halved = 0.5 * (wide_disp[:, 0::2] + wide_disp[:, 1::2])
+    np.testing.assert_allclose(narrow_disp, halved * 64 / 128, rtol=1e-5, atol=1e-6 * np.abs(wide_disp).max())
+    assert np.abs(wide_disp).mean() > 1.0  # several px: the comparison is not between zeros
+
+
+def test_odd_sizes_and_batches_keep_their_shapes(session) -> None:
+    kitti = read_rgb(KITTI_LEFT)
+    frames = np.stack([cv2.resize(kitti[:, offset : offset + 900], (333, 97)) for offset in (0, 171, 342)])
+    batch = run(session, frames)
+    assert batch.shape == (3, 97, 333) and batch.dtype == np.float32
+    for k in range(3):  # each image of a batch is answered as if it were alone
+        np.testing.assert_allclose(batch[k], run(session, frames[k : k + 1])[0], rtol=1e-5, atol=1e-5)
+    assert not np.allclose(batch[0], batch[1])
+    single = run(session, kitti[None, :, :5])  # 375x5: a sliver still works
+    assert single.shape == (1, 375, 5)
+
+
+def test_openvino_agrees_with_the_cpu_provider(trained_export, session) -> None:
+    if "OpenVINOExecutionProvider" not in ort.get_available_providers():
+        pytest.skip("onnxruntime-openvino not installed")
+    openvino = onnx_export.make_session(trained_export[0].output, "OpenVINOExecutionProvider")
+    image = cv2.resize(read_rgb(KITTI_LEFT), (333, 97))[None]
+    reference = run(session, image)
+    np.testing.assert_allclose(run(openvino, image), reference, rtol=0, atol=1e-4 * np.abs(reference).max())
+
+
+def test_cli_random_init_exports_untrained_single_pass_model(tmp_path: Path, capsys) -> None:
+    output = tmp_path / "nested" / "random.onnx"
+    code = main(
+        ["--random-init", "--seed", "3", "--net-size", "64x128", "--no-flip", "--output", str(output)]
+    )
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    assert "WARNING" in captured.err and "UNTRAINED" in captured.err
+    for size in ("1242x375", "640x480", "1920x1080"):  # the default verification set, figures on stdout
+        assert size in captured.out
+    meta = {p.key: p.value for p in onnx.load(str(output), load_external_data=False).metadata_props}
+    assert meta["mrm.trained"] == "false" and meta["mrm.checkpoint_sha256"] == ""
+    assert meta["mrm.flip"] == "false" and meta["mrm.net_width"] == "128"
+    assert float(meta["mrm.train_baseline_m"]) == KITTI_BASELINE_M
+    assert float(meta["mrm.train_focal_ratio"]) == pytest.approx(721.5377 / 1242) == KITTI_FOCAL_RATIO
+    assert "seed=3" in meta["mrm.source"]
+
+
+def _last_error_line(err: str) -> str:
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert "Traceback" not in err
+    return lines[-1]
+
+
+def test_missing_checkpoint_fails_in_one_line(tmp_path: Path, capsys) -> None:
+    output = tmp_path / "m.onnx"
+    assert main(["--checkpoint", str(tmp_path / "nope.pt"), "--output", str(output)]) == 1
+    line = _last_error_line(capsys.readouterr().err)
+    assert line.startswith("mrm-export: error: checkpoint not found:")
+    assert not output.exists()
+
+
+def test_checkpoint_with_wrong_keys_fails_in_one_line(tmp_path: Path, capsys) -> None:
+    payload = {
+        "format": "monoresmatch-checkpoint",
+        "format_version": 1,
+        "model_config": {},
+        "model": {"encoder.weight": torch.zeros(3)},
+    }
+    torch.save(payload, tmp_path / "keys.pt")
+    output = tmp_path / "m.onnx"
+    assert main(["--checkpoint", str(tmp_path / "keys.pt"), "--output", str(output)]) == 1
+    line = _last_error_line(capsys.readouterr().err)
+    assert (
+        line.startswith("mrm-export: error:")
+        and "missing" in line
+        and "unexpected 1 (encoder.weight)" in line
+    )
+    assert not output.exists()
+
+
+def test_checkpoint_with_wrong_shapes_fails_in_one_line(tmp_path: Path, capsys) -> None:
+    net = build_model()
+    net.refinement.r_res0 = torch.nn.Conv2d(34, 2, 3)  # 2 output channels instead of 1
+    save_checkpoint(tmp_path / "shapes.pt", net, ModelConfig())
+    output = tmp_path / "m.onnx"
+    assert (
+        main(["--checkpoint", str(tmp_path / "shapes.pt"), "--output", str(output), "--net-size", "64x128"])
+        == 1
+    )
+    line = _last_error_line(capsys.readouterr().err)
+    assert (
+        line.startswith("mrm-export: error:") and "mis-shaped" in line and "refinement.r_res0.weight" in line
+    )
+    assert not output.exists()
+
+
+def test_not_a_checkpoint_fails_in_one_line(tmp_path: Path, capsys) -> None:
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    assert main(["--checkpoint", str(tmp_path / "junk.pt"), "--output", str(tmp_path / "m.onnx")]) == 1
+    assert _last_error_line(capsys.readouterr().err).startswith("mrm-export: error: cannot read checkpoint")
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--random-init", "--checkpoint", "x.pt", "--output", "m.onnx"],
+        ["--random-init", "--output", "m.onnx", "--net-size", "100x128"],
+        ["--random-init", "--output", "m.onnx", "--opset", "16"],
+        ["--checkpoint", "x.pt", "--seed", "1", "--output", "m.onnx"],
+        ["--random-init", "--output", "m.onnx", "--quantize", "int8"],
+    ],
+)
+def test_bad_arguments_exit_2_in_one_line(argv: list[str], capsys) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and err.startswith("mrm-export: error:")
+
+
+def test_graph_that_disagrees_with_pytorch_fails_and_writes_nothing(
+    tmp_path: Path, capsys, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Corrupt one weight of the exported graph after the export and before the verification (a real
+    mismatch, run through onnxruntime): exit 1, the figures printed, no output file, no temporary file."""
+    finalize = onnx_export.finalize_model
+
+    def finalize_then_corrupt(path: Path, metadata) -> None:
+        finalize(path, metadata)
+        model = onnx.load(str(path))
+        (weight,) = [t for t in model.graph.initializer if t.name == "network.refinement.r_res0.weight"]
+        weight.CopyFrom(onnx.numpy_helper.from_array(onnx.numpy_helper.to_array(weight) * 1.01, weight.name))
+        onnx.save(model, str(path))
+
+    monkeypatch.setattr(onnx_export, "finalize_model", finalize_then_corrupt)
+    verify = tmp_path / "verify"
+    verify.mkdir()
+    shutil.copy(KITTI_LEFT, verify / "kitti.png")
+    output = tmp_path / "out" / "model.onnx"
+    checkpoint = write_he_checkpoint(tmp_path / "he.pt")
+    argv = ["--checkpoint", str(checkpoint), "--output", str(output), "--net-size", "64x128"]
+    assert main([*argv, "--verify-images", str(verify)]) == 1
+    captured = capsys.readouterr()
+    assert "NO" in captured.out and "kitti.png" in captured.out
+    assert _last_error_line(captured.err).startswith("mrm-export: error: ONNX output differs from PyTorch")
+    assert not output.exists()
+    assert list(output.parent.iterdir()) == []
+
+
+@pytest.mark.slow
+def test_default_network_size_exports_and_verifies(tmp_path: Path) -> None:
+    """The default 384x1280 graph on the default verification set (three real sizes)."""
+    report = export_model(tmp_path / "default.onnx", checkpoint=write_he_checkpoint(tmp_path / "he.pt"))
+    assert report.net_size == (384, 1280) and len({(c.height, c.width) for c in report.cases}) == 3
+    assert all(case.passed for case in report.cases)
+    assert min(case.max_abs_disp_px for case in report.cases) > 1.0

@@ -1,0 +1,142 @@
+"""Reduced precision against fp32 on real images (issue 7): the exported graph through OpenVINO with bf16 inference
+precision, and the int8 QDQ model of `export.quantize` through the CPU EP and OpenVINO.
+
+Error per image: mean |d - d_fp32| / mean |d_fp32| (the issue's "mean relative"), d_fp32 from onnxruntime's CPU
+EP in float32 on the same graph. Tolerances below.
+
+No trained weights exist yet, so the network is RANDOM, and its activations are distributed unlike a trained
+network's: these figures say that the reduced-precision paths compute the same function, not how a trained model
+fares; re-measure when trained weights exist. The weights are the golden test's recipe (tests/model/test_golden.py:
+He-normal weights, disparity heads biased to 4 px), not the default initialisation: the default init's zero head
+biases give disparities of ~0.01 px, on which a relative error measures rounding noise against nearly nothing
+(int8 then shows ~4 %, against ~0.2 % on the recipe network, whose disparities are ~5 px).
+
+The single-pass model (`flip=False`) at the served net size 384x1280 is used: half the work of the flip model and
+the same arithmetic (bf16 index precision problems only show past 256 columns, so a small net size would hide
+them). Calibration images (KITTI 2015 left/right, KITTI object 000000) and evaluation images (KITTI object 000001
+and 000002) are disjoint. Slow: one export at full size, one int8 calibration.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+
+from export import bench
+from tests.conftest import DATA, KITTI_LEFT, KITTI_RIGHT
+
+pytestmark = pytest.mark.slow
+
+#: bf16 keeps 8 significant bits (relative step 2^-8 = 0.4 %); the issue's limit for the served default is 1 %.
+BF16_TOLERANCE = 0.01
+#: The same limit for int8: a configuration that misses it must not be served by default.
+INT8_TOLERANCE = 0.01
+NET_SIZE = (384, 1280)
+OBJECTS = DATA / "kitti_object_lidar_sample" / "training" / "image_2"
+CALIBRATION = (KITTI_LEFT, KITTI_RIGHT, OBJECTS / "000000.png")
+EVALUATION = (OBJECTS / "000001.png", OBJECTS / "000002.png")
+THREADS = len(os.sched_getaffinity(0))
+
+
+@pytest.fixture(scope="module")
+def fp32_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from export.onnx_export import export_model
+    from model.checkpoint import save_checkpoint
+    from model.network import ModelConfig, build_model
+    from tests.model.test_golden import load_recipe
+
+    missing = [p for p in (*CALIBRATION, *EVALUATION) if not p.is_file()]
+    if missing:
+        pytest.fail(f"real test data missing: {missing[0]}")
+    folder = tmp_path_factory.mktemp("precision")
+    network = build_model().eval()
+    load_recipe(network, head_bias=4.0)
+    save_checkpoint(folder / "recipe.pt", network, ModelConfig(), trained=False, source="golden recipe")
+    path = folder / "fp32-noflip.onnx"
+    export_model(
+        path, checkpoint=folder / "recipe.pt", net_size=NET_SIZE, flip=False, verify_images=[KITTI_LEFT]
+    )
+    return path
+
+
+@pytest.fixture(scope="module")
+def int8_model(fp32_model: Path) -> Path:
+    from export.quantize import quantize_model
+
+    path = fp32_model.with_name("int8-noflip.onnx")
+    quantize_model(fp32_model, path, list(CALIBRATION), evaluation_images=list(EVALUATION), timing_runs=1)
+    return path
+
+
+@pytest.fixture(scope="module")
+def references(fp32_model: Path) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(image, fp32 CPU EP disparity) for each evaluation image."""
+    images = [bench.read_image(p) for p in EVALUATION]
+    return [(image, bench.reference_disparity(fp32_model, image, THREADS)) for image in images]
+
+
+def errors_on(model: Path, provider: str, hint: str | None, references: list) -> list[float]:
+    """Mean relative error of each evaluation image on (provider, OpenVINO precision hint)."""
+    if provider not in bench_providers():
+        pytest.skip(f"{provider} is not available in this onnxruntime build")
+    try:
+        session = bench.make_session(model, provider, hint, THREADS)
+    except Exception as exc:  # the EP's own load failure: not what this test measures
+        pytest.skip(f"{provider} failed to load the model: {bench.one_line(exc)}")
+    errors = []
+    for image, ref in references:
+        (disp,) = session.run([bench.OUTPUT_NAME], {bench.INPUT_NAME: image[None]})
+        errors.append(bench.relative_error(np.asarray(disp)[0], ref)[0])
+    return errors
+
+
+def bench_providers() -> list[str]:
+    import onnxruntime as ort
+
+    return list(ort.get_available_providers())
+
+
+def float_index_warp(model: Path) -> bool:
+    """True when the graph's warps gather with GatherElements on indices computed in float from x +- d (the
+    reference sampler's formulation, model/layers.py): OpenVINO's bf16 mode computes x +- d in bf16, whose
+    integers are exact only up to 256, so column 1279 becomes 1280 (out of range) and sub-pixel weights are lost."""
+    graph = onnx.load(str(model), load_external_data=False).graph
+    return any(node.op_type == "GatherElements" for node in graph.node)
+
+
+def test_openvino_bf16_matches_fp32(fp32_model: Path, references: list) -> None:
+    try:
+        errors = errors_on(fp32_model, bench.OPENVINO_EP, "bf16", references)
+        failure = None if max(errors) <= BF16_TOLERANCE else f"mean relative errors {errors}"
+    except pytest.skip.Exception:
+        raise
+    except Exception as exc:  # onnxruntime.Fail from the OpenVINO subgraph at run time
+        failure = bench.one_line(exc)
+    if failure is not None and float_index_warp(fp32_model):
+        pytest.xfail(f"known (issue 7 report): bf16 needs an integer-index warp; got {failure[:200]}")
+    assert failure is None, failure
+
+
+def test_openvino_fp32_is_exact_to_rounding(fp32_model: Path, references: list) -> None:
+    errors = errors_on(fp32_model, bench.OPENVINO_EP, "f32", references)
+    assert max(errors) < 1e-4, errors
+
+
+def test_references_are_realistic_disparities(references: list) -> None:
+    """The recipe network's answer is a few px everywhere (else a relative error would mean little)."""
+    for _, ref in references:
+        assert 1.0 < float(np.mean(ref)) < 100.0 and float(np.min(ref)) >= 0.0
+
+
+def test_int8_cpu_matches_fp32(int8_model: Path, references: list) -> None:
+    errors = errors_on(int8_model, bench.CPU_EP, None, references)
+    assert max(errors) <= INT8_TOLERANCE, f"mean relative errors {errors} > {INT8_TOLERANCE}"
+
+
+def test_int8_openvino_matches_fp32(int8_model: Path, references: list) -> None:
+    errors = errors_on(int8_model, bench.OPENVINO_EP, "f32", references)
+    assert max(errors) <= INT8_TOLERANCE, f"mean relative errors {errors} > {INT8_TOLERANCE}"
