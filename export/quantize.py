@@ -17,6 +17,15 @@ images. What stays float:
 The model is optimised at onnxruntime's hardware-independent BASIC level first (constant folding, Pad folded into
 Conv), so each quantized Conv reads its input straight from the previous quantized layer.
 
+Measured at 384x1280 with flip (He-normal random weights with 4 px head biases, the golden test's recipe: no
+trained weights exist yet, and trained weights have other activation statistics, so re-measure with them):
+held-out KITTI frames, mean relative error 1.0e-3, p99 3.6e-3, max |diff| 0.04 px; speed-up on a 2-core Xeon
+(busy, shared machine) x1.05-1.31 on the CPU EP (QLinearConv is ~3x faster than the fp32 convs, but the float
+ConvTransposes (~30 % of the time) and the Quantize/Dequantize/Transpose glue around the float ops eat most of
+it) and none on the OpenVINO EP (x0.95-1.01; quantizing the ConvTransposes too did not help either). With the
+reference initialisation (disparities ~0.01 px) the relative error is 5 % mean: rounding against nearly nothing.
+Calibration at 384x1280 peaks at ~6 GB of RAM (onnxruntime's calibrator runs an unoptimised graph).
+
 Error: per pixel |d_int8 - d_fp32| / max(|d_fp32|, 1 % of that image's max |d_fp32|) (the floor keeps near-zero
 disparities from dominating), summarised as mean and 99th percentile over all pixels of the evaluation images.
 Speed-up: median wall time of fp32 / int8 on the same image and session settings (one warm-up run each).
