@@ -212,6 +212,9 @@ def _create(path: Path, provider: str, threads: int, config: SessionConfig) -> o
     options.inter_op_num_threads = 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # Every request may have its own image size: onnxruntime's memory pattern caches one arena plan per input
+    # shape seen twice, so resident memory grew ~1 GB per repeated size at 384x1280; without it, it stays flat.
+    options.enable_mem_pattern = False
     for key, value in config.session_config.items():
         options.add_session_config_entry(key, value)
     providers: Sequence[str | tuple[str, dict[str, str]]]
