@@ -24,6 +24,22 @@ from tests.conftest import DATA, KITTI_LEFT, REPO
 
 NET_SIZE = (128, 256)  # small network input: the export and every test run stay fast
 KITTI_OBJECT_IMAGES = DATA / "kitti_object_lidar_sample" / "training" / "image_2"
+#: The odd-but-valid image variants written by `variants` (beyond the plain KITTI PNG and the object frames).
+ODD_VALID_IMAGES = (
+    "kitti.jpg",
+    "kitti.webp",
+    "kitti.bmp",
+    "kitti.tiff",
+    "kitti_rgb16.png",
+    "kitti_grey16.png",
+    "kitti_grey.png",
+    "kitti_palette.png",
+    "kitti_rgba.png",
+    "kitti_cmyk.jpg",
+    "kitti_exif6.png",
+    "kitti_exif8.jpg",
+    "small_64x20.png",
+)
 SERVE = Path(sys.executable).with_name("mrm-serve")
 EXPORT = Path(sys.executable).with_name("mrm-export")
 

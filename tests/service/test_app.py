@@ -20,7 +20,7 @@ from PIL import Image
 from service.app import create_app, load_configured_session
 from service.session import DepthSession
 from service.settings import Settings
-from tests.service.conftest import ReferenceDisparities, Variant, png_bomb_header
+from tests.service.conftest import ODD_VALID_IMAGES, ReferenceDisparities, Variant, png_bomb_header
 
 UPLOAD_LIMIT = 4 * 1024 * 1024
 
@@ -119,22 +119,7 @@ def test_focal_px_query_sets_the_depth_scale(client: TestClient, variants: dict[
 
 @pytest.mark.parametrize(
     "name",
-    [
-        "kitti.jpg",
-        "kitti.webp",
-        "kitti.bmp",
-        "kitti.tiff",
-        "kitti_rgb16.png",
-        "kitti_grey16.png",
-        "kitti_grey.png",
-        "kitti_palette.png",
-        "kitti_rgba.png",
-        "kitti_cmyk.jpg",
-        "kitti_exif6.png",
-        "kitti_exif8.jpg",
-        "small_64x20.png",
-        "kitti_object_000000.png",
-    ],
+    [*ODD_VALID_IMAGES, "kitti_object_000000.png"],
 )
 def test_odd_but_valid_images_give_their_oriented_size(
     client: TestClient, variants: dict[str, Variant], name: str

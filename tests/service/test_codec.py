@@ -27,7 +27,7 @@ from service.errors import (
     UnsupportedImageError,
 )
 from service.quantity import Quantity, default_focal_px, disparity_to_depth, to_quantity
-from tests.service.conftest import Variant, png_bomb_header
+from tests.service.conftest import ODD_VALID_IMAGES, Variant, png_bomb_header
 
 MAX_PIXELS = 40_000_000
 
@@ -40,23 +40,7 @@ def _encode(rgb: np.ndarray, fmt: str) -> bytes:
 
 @pytest.mark.parametrize(
     "name",
-    [
-        "kitti.png",
-        "kitti.jpg",
-        "kitti.webp",
-        "kitti.bmp",
-        "kitti.tiff",
-        "kitti_rgb16.png",
-        "kitti_grey16.png",
-        "kitti_grey.png",
-        "kitti_palette.png",
-        "kitti_rgba.png",
-        "kitti_cmyk.jpg",
-        "kitti_exif6.png",
-        "kitti_exif8.jpg",
-        "small_64x20.png",
-        "kitti_object_000000.png",
-    ],
+    ["kitti.png", *ODD_VALID_IMAGES, "kitti_object_000000.png"],
 )
 def test_decode_gives_the_expected_rgb(variants: dict[str, Variant], name: str) -> None:
     variant = variants[name]

@@ -20,6 +20,7 @@ import pytest
 from PIL import Image
 
 from tests.service.conftest import (
+    ODD_VALID_IMAGES,
     SERVE,
     ReferenceDisparities,
     ServerProcess,
@@ -101,21 +102,7 @@ def test_formats_and_quantities_on_real_images(
 
 @pytest.mark.parametrize(
     "name",
-    [
-        "kitti.jpg",
-        "kitti.webp",
-        "kitti.bmp",
-        "kitti.tiff",
-        "kitti_rgb16.png",
-        "kitti_grey16.png",
-        "kitti_grey.png",
-        "kitti_palette.png",
-        "kitti_rgba.png",
-        "kitti_cmyk.jpg",
-        "kitti_exif6.png",
-        "kitti_exif8.jpg",
-        "small_64x20.png",
-    ],
+    ODD_VALID_IMAGES,
 )
 def test_odd_but_valid_images(server: ServerProcess, variants: dict[str, Variant], name: str) -> None:
     variant = variants[name]
