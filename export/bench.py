@@ -269,17 +269,14 @@ def measure_floor(net_size: tuple[int, int], threads: Sequence[int], gemm_size: 
 
 
 def provider_options(provider: str, precision_hint: str | None, threads: int) -> dict[str, str]:
-    """The OpenVINO EP options of a configuration (empty for the CPU EP).
-
-    The EP's own `precision` option only offers FP32/ACCURACY on CPU; bf16 (and f32, explicitly) is set with
-    the OpenVINO property INFERENCE_PRECISION_HINT through `load_config`.
-    """
+    """The OpenVINO EP options of a configuration (empty for the CPU EP): exactly the service's
+    (`service.session.openvino_provider_options`: one stream, batch fixed to 1, the precision hint through
+    `load_config`, since the EP's own `precision` option offers only FP32/ACCURACY on CPU)."""
     if provider != OPENVINO_EP:
         return {}
-    options = {"device_type": "CPU", "num_of_threads": str(threads)}
-    if precision_hint is not None:
-        options["load_config"] = json.dumps({"CPU": {"INFERENCE_PRECISION_HINT": precision_hint}})
-    return options
+    from service.session import openvino_provider_options
+
+    return openvino_provider_options(threads, precision_hint or "f32")
 
 
 def make_session(model: Path, provider: str, precision_hint: str | None, threads: int) -> Any:

@@ -79,7 +79,7 @@ def _linear_taps(in_size: int, out_size: Tensor) -> tuple[Tensor, Tensor, Tensor
     numerator = (2 * dst + 1) * in_size - out_size
     numerator = torch.where(numerator > 0, numerator, 0)
     denominator = 2 * out_size
-    lower = torch.div(numerator, denominator, rounding_mode="floor")
+    lower = torch.div(numerator, denominator, rounding_mode="trunc")  # >= 0: = floor, and OpenVINO takes it
     weight = (numerator - lower * denominator).to(torch.float32) / denominator.to(torch.float32)
     lower = torch.where(lower < in_size - 1, lower, in_size - 1)
     upper = torch.where(lower + 1 < in_size - 1, lower + 1, in_size - 1)

@@ -62,7 +62,9 @@ def resize_weights(in_size: Tensor, out_size: int) -> Tensor:
     """
     src = arange(in_size)
     dst = torch.arange(out_size, device=in_size.device)
-    nearest_src = torch.div(dst * in_size, out_size, rounding_mode="floor")
+    # Operands are >= 0, so trunc = floor; trunc exports as a plain Div (floor adds Less/Xor/Mod, which the
+    # OpenVINO EP does not take: it would split the graph and run them on the CPU EP).
+    nearest_src = torch.div(dst * in_size, out_size, rounding_mode="trunc")
     nearest = (src.unsqueeze(0) == nearest_src.unsqueeze(1)).to(torch.float32)
     scale = in_size.to(torch.float32) / float(out_size)
     centre = (dst.to(torch.float32) + 0.5) * scale

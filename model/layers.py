@@ -1,13 +1,14 @@
 """Shared layers that reproduce the reference TensorFlow ops exactly (spec §0).
 
-- `ConvReLU`: `tf.nn.conv2d(padding='SAME')` + bias + ReLU. TF 'SAME' pads asymmetrically for stride 2
+- `ConvReLU`: `tf.nn.conv2d(padding='SAME')` + bias + ReLU (`forward_cat` for a conv of a channel concat). TF 'SAME' pads asymmetrically for stride 2
   (k=7 -> (2, 3), k=5 -> (1, 2), k=3 -> (0, 1)), so the padding is an explicit `F.pad` before a conv with
   padding=0; that is what makes the authors' released weights give identical outputs once imported.
 - `DeconvReLU`: `tf.nn.conv2d_transpose(padding='SAME')` with output forced to input*stride + bias + ReLU;
   for (k=4, s=2) and (k=8, s=4) this is `ConvTranspose2d(padding=(k - s) // 2)` exactly.
 - `warp_left` / `warp_right`: the reference `bilinear_sampler.py` (x - d and x + d, d in pixels), including
   its border behaviour: output 0 where the sample position x is outside [0, W-1), and a zero last row.
-- `correlation_1d`: the ±max_disp horizontal correlation as a channel mean (`ops.py::correlation_map`).
+- `correlation_1d`: the ±max_disp horizontal correlation as a channel mean (`ops.py::correlation_map`),
+  computed with batched matrix products.
 - `resize_bilinear_tf`: TF1 `tf.image.resize_images` bilinear (align_corners=False, legacy src = dst*in/out
   mapping without half-pixel centres), used to bring the multi-scale disparities to full resolution.
 
@@ -17,6 +18,7 @@ All tensors are NCHW.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -59,8 +61,36 @@ class ConvReLU(nn.Conv2d):
         assert self.bias is not None
         nn.init.zeros_(self.bias)
 
+    def _conv_same(self, x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+        """The conv with TF 'SAME' padding: the conv's own padding where it is symmetric (stride 1), else an
+        explicit asymmetric `F.pad` first (stride 2)."""
+        before, after = self.tf_pad[0], self.tf_pad[1]
+        if before == after:
+            return F.conv2d(x, weight, bias, self.stride, padding=before)
+        return F.conv2d(F.pad(x, self.tf_pad), weight, bias, self.stride)
+
     def forward(self, x: Tensor) -> Tensor:
-        return F.relu(super().forward(F.pad(x, self.tf_pad)))
+        return F.relu(self._conv_same(x, self.weight, self.bias))
+
+    def forward_cat(self, parts: Sequence[Tensor]) -> Tensor:
+        """`self(torch.cat(parts, dim=1))` without building the concatenation: the sum of each part's
+        convolution with its slice of the input channels (bias once), then ReLU. Same result to float
+        rounding (~1e-7 relative). Why: the reference concatenates few-channel disparities with features
+        (66 = 32 + 2 + 32 channels at full resolution); on OpenVINO bf16 such a concat runs a reference
+        kernel and the conv over the misaligned channel count runs ~10x below the AMX rate, while the
+        per-part convs are aligned and their sums fuse into the convolutions (2x the refinement's speed).
+        """
+        start = 0
+        out: Tensor | None = None
+        for part in parts:
+            stop = start + part.shape[1]
+            bias = self.bias if out is None else None
+            y = self._conv_same(part, self.weight[:, start:stop], bias)
+            out = y if out is None else out + y
+            start = stop
+        if out is None or start != self.in_channels:
+            raise ValueError(f"parts have {start} channels in all, the conv takes {self.in_channels}")
+        return F.relu(out)
 
 
 class DeconvReLU(nn.ConvTranspose2d):
@@ -84,58 +114,84 @@ class DeconvReLU(nn.ConvTranspose2d):
         return F.relu(super().forward(x))
 
 
-def _sample_horizontal(img: Tensor, x_px: Tensor) -> Tensor:
-    """Sample `img` (B, C, H, W) at horizontal positions `x_px` (B, 1, H, W), rows unchanged.
+def _sample_horizontal(img: Tensor, offset_px: Tensor) -> Tensor:
+    """Sample `img` (B, C, H, W) at (j + offset_px, i): horizontal linear interpolation, rows unchanged.
 
-    Follows the reference sampler step by step: corners floor(x) and floor(x)+1 clamped to [0, W-1], weights
-    from the *clamped* corners (so they cancel to 0 outside [0, W-1)), and the y weights of an integer row,
-    which are 1 except in the last row where both clamp to H-1 and give 0.
-    Positions and weights are float32 even under bf16/fp16 autocast: bf16 cannot hold column indices > 256.
+    The reference sampler's result, border behaviour included: output 0 where the sample position
+    x = j + offset is outside [0, W-1) (x = W-1 included) and in the last row (there both y corners clamp to
+    H-1 and the y weight is 0). Inside, (1 - f) * img[x0] + f * img[x0 + 1] with x0 = floor(x), f = x - x0.
+
+    Deliberate deviation (README): the reference forms x = j + offset as one float and takes floor/fraction
+    of it; here the column is integer arithmetic, x0 = j + floor(offset) and f = offset - floor(offset).
+    That is the exact result the float32 sum rounds (by up to ~6e-5 px at x ~ 1279; 8.7e-6 on the golden
+    case) and, above all, keeps the indices exact when a runtime computes floats in bf16 (OpenVINO's bf16
+    inference precision, CUDA autocast): bf16 cannot hold column indices > 256. Each output pixel reads
+    its two corners as whole channel vectors from a channels-last view (a row gather each).
+    A NaN offset gives a NaN output (so training sees a non-finite loss), never an out-of-range index.
     """
-    _, channels, height, width = img.shape
-    x_px = x_px.float()
-    x0 = torch.floor(x_px)
-    x0_safe = x0.clamp(0, width - 1)
-    x1_safe = (x0 + 1).clamp(0, width - 1)
-    wt_x0 = x1_safe - x_px
-    wt_x1 = x_px - x0_safe
-    # A NaN disparity must give a NaN output (so the training loop sees a non-finite loss), not an
-    # out-of-range gather: NaN corners index column 0 while their NaN weights keep the output NaN.
-    idx0 = torch.where(x0_safe == x0_safe, x0_safe, 0.0).long().expand(-1, channels, -1, -1)
-    idx1 = torch.where(x1_safe == x1_safe, x1_safe, 0.0).long().expand(-1, channels, -1, -1)
-    out = (wt_x0 * torch.gather(img, 3, idx0) + wt_x1 * torch.gather(img, 3, idx1)).to(img.dtype)
-    # wt_y0 = y1_safe - y is 1 for y < H-1 and 0 in the last row (y1 clamps to H-1 = y).
-    rows = torch.arange(height, device=img.device).view(1, 1, height, 1)
-    return out * (rows < height - 1).to(out.dtype)
-
-
-def _columns(disp_px: Tensor) -> Tensor:
-    """Column index j as float, broadcastable against (B, 1, H, W)."""
-    width = disp_px.shape[-1]
-    return torch.arange(width, device=disp_px.device, dtype=torch.float32).view(1, 1, 1, width)
+    batch, channels, height, width = img.shape
+    offset = offset_px.float()
+    # |offset| >= W already puts x outside [0, W-1); the clamp keeps the int64 cast finite.
+    step = torch.floor(offset.clamp(-2.0 * width, 2.0 * width))
+    frac = offset - step
+    step_int = torch.where(step == step, step, torch.zeros_like(step)).to(torch.int64)
+    cols = torch.arange(width, device=img.device, dtype=torch.int64).view(1, 1, 1, width)
+    x0 = cols + step_int  # (B, 1, H, W)
+    # x in [0, W-1) <=> x0 in [0, W-2]; tested as "clamping leaves x0 alone" (a two-sided Clip and an Equal:
+    # OpenVINO takes neither int64 LessOrEqual nor a one-sided int64 Clip, and would split the graph).
+    x0_safe = x0.clamp(0, width - 2)
+    inside = (x0_safe == x0).to(frac.dtype)
+    row_start = torch.arange(batch * height, device=img.device, dtype=torch.int64).view(batch, 1, height, 1)
+    flat0 = (row_start * width + x0_safe).reshape(-1)  # (B*H*W,) into the channels-last pixel rows
+    pixels = img.permute(0, 2, 3, 1).reshape(batch * height * width, channels)
+    frac = frac.reshape(-1, 1)
+    out = (1.0 - frac) * pixels[flat0] + frac * pixels[flat0 + 1]  # (B*H*W, C)
+    out = (out * inside.reshape(-1, 1)).view(batch, height, width, channels).permute(0, 3, 1, 2)
+    return F.pad(out[:, :, :-1], (0, 0, 0, 1)).to(img.dtype)  # the zero last row
 
 
 def warp_left(img: Tensor, disp_px: Tensor) -> Tensor:
     """`generate_image_left`: img sampled at (x - d, y). img (B, C, H, W), disp_px (B, 1, H, W) in pixels
     of img's resolution. Reconstructs the left view from the right image when d >= 0."""
-    return _sample_horizontal(img, _columns(disp_px) - disp_px.float())
+    return _sample_horizontal(img, -disp_px)
 
 
 def warp_right(img: Tensor, disp_px: Tensor) -> Tensor:
     """`generate_image_right`: img sampled at (x + d, y). img (B, C, H, W), disp_px (B, 1, H, W) in pixels
     of img's resolution. Reconstructs the right view from the left image when d >= 0."""
-    return _sample_horizontal(img, _columns(disp_px) - (-disp_px.float()))
+    return _sample_horizontal(img, disp_px)
+
+
+#: Columns per block of `correlation_1d`'s matrix products (>= 2 * max_disp; 64 measured fastest on OpenVINO).
+CORRELATION_BLOCK = 64
 
 
 def correlation_1d(x: Tensor, y: Tensor, max_disp: int = 20) -> Tensor:
     """Horizontal correlation: channel k (k = 0..2*max_disp) is mean_c(x(r, c) * y(r, c + k - max_disp)),
-    with y zero outside the image. x, y (B, C, H, W) -> (B, 2*max_disp + 1, H, W)."""
-    width = x.shape[-1]
-    y_pad = F.pad(y, (max_disp, max_disp))  # (B, C, H, W + 2*max_disp)
-    return torch.cat(
-        [(y_pad[..., k : k + width] * x).mean(dim=1, keepdim=True) for k in range(2 * max_disp + 1)],
-        dim=1,
-    )
+    with y zero outside the image. x, y (B, C, H, W) -> (B, 2*max_disp + 1, H, W).
+
+    Computed as batched matrix products, not as 2*max_disp + 1 shifted products (same result to float
+    rounding, ~2e-7): per image row, blocks of `block` x columns (block, C) times the y window they can reach,
+    (C, block + 2*max_disp), give every (column, shift) pair of the block; entry (i, i + k) of each product is
+    shift k, read off as a band by the flat reshape trick (a row of length L + 1 walks a diagonal of L).
+    One MatMul instead of 41 slices, products and reductions: 2.4x faster on OpenVINO, and GEMM-friendly.
+    """
+    batch, channels, height, width = x.shape
+    span = 2 * max_disp + 1
+    block = max(CORRELATION_BLOCK, 2 * max_disp)
+    n_blocks = -(-width // block)
+    padded = n_blocks * block
+    x_blocks = F.pad(x, (0, padded - width)).permute(0, 2, 3, 1)  # (B, H, padded, C)
+    x_blocks = x_blocks.reshape(batch, height, n_blocks, block, channels)
+    # y shifted right by max_disp (padded column p holds y column p - max_disp), one extra block at the end
+    y_pad = F.pad(y, (max_disp, (n_blocks + 1) * block - width - max_disp))
+    y_blocks = y_pad.reshape(batch, channels, height, n_blocks + 1, block).permute(0, 2, 3, 1, 4)
+    window = torch.cat([y_blocks[:, :, :-1], y_blocks[:, :, 1:, :, : 2 * max_disp]], dim=-1)
+    scores = torch.matmul(x_blocks, window)  # (B, H, blocks, block, block + 2*max_disp)
+    flat = F.pad(scores.reshape(batch, height, n_blocks, block * (block + 2 * max_disp)), (0, block))
+    band = flat.reshape(batch, height, n_blocks, block, block + 2 * max_disp + 1)[..., :span]
+    corr = band.reshape(batch, height, padded, span)[:, :, :width]
+    return corr.permute(0, 3, 1, 2) / channels
 
 
 def _legacy_axis(in_size: int, out_size: int, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:

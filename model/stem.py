@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import torch
 from torch import Tensor, nn
 
 from model.layers import ConvReLU, DeconvReLU
@@ -38,5 +37,6 @@ class FeatureExtractor(nn.Module):
     def forward(self, image: Tensor) -> StemFeatures:
         conv1 = self.conv1(image)  # (B, 64, H/2, W/2)
         conv2 = self.conv2(conv1)  # (B, 128, H/4, W/4)
-        fused = torch.cat([self.up_conv1(conv1), self.up_conv2(conv2)], dim=1)  # (B, 64, H, W)
-        return StemFeatures(f0=self.up_conv12(fused), f1=conv1, f2=conv2)
+        # 1x1 conv of cat[up_conv1, up_conv2] (B, 64, H, W), without materialising the concat
+        fused = self.up_conv12.forward_cat([self.up_conv1(conv1), self.up_conv2(conv2)])
+        return StemFeatures(f0=fused, f1=conv1, f2=conv2)

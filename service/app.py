@@ -34,6 +34,7 @@ def load_configured_session(settings: Settings) -> DepthSession:
     config = SessionConfig(
         provider=settings.provider,
         threads=settings.threads,
+        precision=settings.precision,
         openvino_options=settings.openvino_options,
         session_config=settings.session_config,
     )

@@ -53,6 +53,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="execution provider (MRM_PROVIDER)",
     )
     parser.add_argument(
+        "--precision",
+        choices=("auto", "bf16", "f32"),
+        default=None,
+        help="OpenVINO inference precision, auto = bf16 where the CPU runs it natively (MRM_PRECISION)",
+    )
+    parser.add_argument(
         "--log-level", choices=("debug", "info", "warning", "error"), default=None, help="(MRM_LOG_LEVEL)"
     )
     return parser

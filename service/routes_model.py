@@ -26,6 +26,7 @@ class ModelResponse(BaseModel):
     metadata: dict[str, str]
     provider: str
     providers: list[str]
+    precision: str
     threads: int
     load_s: float | None
 
@@ -52,6 +53,7 @@ async def model_info(session: SessionDep, state: StateDep) -> ModelResponse:
         metadata=dict(info.metadata),
         provider=session.provider,
         providers=list(session.providers),
+        precision=session.precision,
         threads=session.threads,
         load_s=state.load_s,
     )

@@ -3,10 +3,15 @@
 Model contract (written by `export.onnx_export`): input `image` uint8 (N, H, W, 3) RGB with dynamic N/H/W,
 output `disparity` float32 (N, H, W) in pixels of the input image; every pre/post-processing step is in the
 graph. `metadata_props` carry the `mrm.*` keys parsed into `ModelInfo`.
+
+The OpenVINO EP compiles the graph with N fixed to 1 (`reshape_input`; H and W stay dynamic): with a dynamic
+batch OpenVINO picks shape-agnostic kernels and ran the 1242x375 frame ~1.6x slower. The service infers one
+image per call anyway; `predict_batch` runs a batch image by image there.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import time
@@ -20,7 +25,7 @@ import numpy as np
 import onnxruntime as ort
 
 from service.errors import ModelLoadError
-from service.settings import Provider
+from service.settings import Precision, Provider
 
 log = logging.getLogger(__name__)
 
@@ -29,6 +34,10 @@ OUTPUT_NAME = "disparity"
 CPU_EP = "CPUExecutionProvider"
 OPENVINO_EP = "OpenVINOExecutionProvider"
 _PROVIDER_NAMES = {"cpu": CPU_EP, "openvino": OPENVINO_EP}
+#: Largest image side the OpenVINO EP compiles for (JPEG's limit; the service's max_pixels caps the area).
+MAX_SIDE = 65535
+#: CPU flags (/proc/cpuinfo) with which OpenVINO runs bf16 natively.
+BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
 UNTRAINED_WARNING = "untrained model (mrm.trained=false): random weights, the depth it returns is meaningless"
 REQUIRED_METADATA = (
     "mrm.version",
@@ -77,12 +86,14 @@ class SessionConfig:
     `provider`: `auto` tries OpenVINO first and falls back to the plain CPU provider when it is absent or fails
     to load or to run the warm-up; `openvino` fails instead of falling back. `threads`: intra-op threads of
     either provider, 0 = the cores available. `openvino_options`: OpenVINO EP provider options on top of
-    device_type=CPU and num_of_threads. `session_config`: onnxruntime session config entries
+    device_type=CPU and num_of_threads; they override the defaults below. `precision`: OpenVINO's
+    INFERENCE_PRECISION_HINT (auto = bf16 where the CPU runs it natively, `resolve_precision`). `session_config`: onnxruntime session config entries
     (`SessionOptions.add_session_config_entry`, e.g. `session.intra_op.allow_spinning`).
     """
 
     provider: Provider = "auto"
     threads: int = 0
+    precision: Precision = "auto"
     openvino_options: Mapping[str, str] = field(default_factory=dict)
     session_config: Mapping[str, str] = field(default_factory=dict)
 
@@ -93,6 +104,44 @@ def available_cores() -> int:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
         return os.cpu_count() or 1
+
+
+def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> frozenset[str]:
+    """The CPU's feature flags (empty where /proc/cpuinfo is absent: not Linux)."""
+    try:
+        text = cpuinfo.read_text()
+    except OSError:
+        return frozenset()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            return frozenset(line.partition(":")[2].split())
+    return frozenset()
+
+
+def resolve_precision(precision: Precision, flags: frozenset[str] | None = None) -> str:
+    """`auto` -> "bf16" where the CPU has one of BF16_CPU_FLAGS (AMX: ~6.7x the fp32 GEMM rate here), else
+    "f32"; explicit values are returned as they are."""
+    if precision != "auto":
+        return precision
+    flags = cpu_flags() if flags is None else flags
+    return "bf16" if any(flag in flags for flag in BF16_CPU_FLAGS) else "f32"
+
+
+def openvino_provider_options(
+    threads: int, precision: str, overrides: Mapping[str, str] | None = None
+) -> dict[str, str]:
+    """The OpenVINO EP options the service (and `mrm-bench`) use: CPU device, `threads` threads in one stream
+    (latency, not throughput), the precision hint through `load_config`, batch fixed to 1 (module docstring);
+    `overrides` last."""
+    options = {
+        "device_type": "CPU",
+        "num_of_threads": str(threads),
+        "num_streams": "1",
+        "load_config": json.dumps({"CPU": {"INFERENCE_PRECISION_HINT": precision}}),
+        "reshape_input": f"{INPUT_NAME}[1,1..{MAX_SIDE},1..{MAX_SIDE},3]",
+    }
+    options.update(overrides or {})
+    return options
 
 
 def _parse_bool(key: str, value: str) -> bool:
@@ -153,12 +202,16 @@ def _check_io(session: ort.InferenceSession) -> None:
 class DepthSession:
     """One onnxruntime session of a monoResMatch export. `predict` may be called from several threads."""
 
-    def __init__(self, session: ort.InferenceSession, info: ModelInfo, path: Path, threads: int) -> None:
+    def __init__(
+        self, session: ort.InferenceSession, info: ModelInfo, path: Path, threads: int, precision: str
+    ) -> None:
         self._session = session
         self.info = info
         self.path = path
         self.threads = threads
         self.providers: tuple[str, ...] = tuple(session.get_providers())
+        #: the arithmetic of the convolutions: the OpenVINO hint, or "f32" on the plain CPU provider
+        self.precision = precision if self.provider == OPENVINO_EP else "f32"
 
     @property
     def ort_session(self) -> ort.InferenceSession:
@@ -178,6 +231,8 @@ class DepthSession:
         """(N, H, W, 3) uint8 RGB -> (N, H, W) float32 disparity in pixels of those images."""
         if images_rgb.dtype != np.uint8 or images_rgb.ndim != 4 or images_rgb.shape[3] != 3:
             raise ValueError(f"expected uint8 (N, H, W, 3), got {images_rgb.dtype} {images_rgb.shape}")
+        if self.provider == OPENVINO_EP and len(images_rgb) != 1:  # compiled for N = 1
+            return np.stack([self.predict(image) for image in images_rgb])
         (disp_px,) = self._session.run([OUTPUT_NAME], {INPUT_NAME: np.ascontiguousarray(images_rgb)})
         if disp_px.shape != images_rgb.shape[:3]:
             raise RuntimeError(
@@ -219,7 +274,9 @@ def _create(path: Path, provider: str, threads: int, config: SessionConfig) -> o
         options.add_session_config_entry(key, value)
     providers: Sequence[str | tuple[str, dict[str, str]]]
     if provider == OPENVINO_EP:
-        ov_options = {"device_type": "CPU", "num_of_threads": str(threads), **config.openvino_options}
+        ov_options = openvino_provider_options(
+            threads, resolve_precision(config.precision), config.openvino_options
+        )
         providers = [(OPENVINO_EP, ov_options), CPU_EP]
     else:
         providers = [CPU_EP]
@@ -237,13 +294,14 @@ def _open(path: Path, provider: str, threads: int, config: SessionConfig, warmup
     session = _create(path, provider, threads, config)
     _check_io(session)
     info = parse_metadata(session.get_modelmeta().custom_metadata_map)
-    depth_session = DepthSession(session, info, path, threads)
+    depth_session = DepthSession(session, info, path, threads, resolve_precision(config.precision))
     warm_s = depth_session.warm_up(warmup_runs)
     log.info(
-        "loaded %s (%s) on %s, %d threads, in %.2f s (warm-up: %d runs, %.2f s)",
+        "loaded %s (%s) on %s (%s), %d threads, in %.2f s (warm-up: %d runs, %.2f s)",
         path,
         info.model_id,
         depth_session.provider,
+        depth_session.precision,
         threads,
         time.perf_counter() - start,
         warmup_runs,

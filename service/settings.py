@@ -13,6 +13,7 @@ from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 Provider = Literal["auto", "cpu", "openvino"]
+Precision = Literal["auto", "bf16", "f32"]
 
 MIB = 1024 * 1024
 
@@ -30,6 +31,12 @@ class Settings(BaseSettings):
     threads: Annotated[int, Field(ge=0, description="onnxruntime threads; 0 = the cores available")] = 0
     provider: Annotated[
         Provider, Field(description="auto = OpenVINO when it loads and runs, else the plain CPU provider")
+    ] = "auto"
+    precision: Annotated[
+        Precision,
+        Field(
+            description="OpenVINO inference precision: auto = bf16 where the CPU has AMX or AVX-512 BF16, else f32"
+        ),
     ] = "auto"
     openvino_options: Annotated[
         dict[str, str],

@@ -23,7 +23,6 @@ import os
 from pathlib import Path
 
 import numpy as np
-import onnx
 import pytest
 
 from export import bench
@@ -100,25 +99,11 @@ def bench_providers() -> list[str]:
     return list(ort.get_available_providers())
 
 
-def float_index_warp(model: Path) -> bool:
-    """True when the graph's warps gather with GatherElements on indices computed in float from x +- d (the
-    reference sampler's formulation, model/layers.py): OpenVINO's bf16 mode computes x +- d in bf16, whose
-    integers are exact only up to 256, so column 1279 becomes 1280 (out of range) and sub-pixel weights are lost."""
-    graph = onnx.load(str(model), load_external_data=False).graph
-    return any(node.op_type == "GatherElements" for node in graph.node)
-
-
 def test_openvino_bf16_matches_fp32(fp32_model: Path, references: list) -> None:
-    try:
-        errors = errors_on(fp32_model, bench.OPENVINO_EP, "bf16", references)
-        failure = None if max(errors) <= BF16_TOLERANCE else f"mean relative errors {errors}"
-    except pytest.skip.Exception:
-        raise
-    except Exception as exc:  # onnxruntime.Fail from the OpenVINO subgraph at run time
-        failure = bench.one_line(exc)
-    if failure is not None and float_index_warp(fp32_model):
-        pytest.xfail(f"known (issue 7 report): bf16 needs an integer-index warp; got {failure[:200]}")
-    assert failure is None, failure
+    """The served default on AMX CPUs. Before the integer-column warp (model/layers.py) this crashed: bf16
+    column positions cannot hold integers past 256."""
+    errors = errors_on(fp32_model, bench.OPENVINO_EP, "bf16", references)
+    assert max(errors) <= BF16_TOLERANCE, f"mean relative errors {errors} > {BF16_TOLERANCE}"
 
 
 def test_openvino_fp32_is_exact_to_rounding(fp32_model: Path, references: list) -> None:

@@ -52,12 +52,15 @@ def np_reference_sampler(img: np.ndarray, coords_x: np.ndarray) -> np.ndarray:
     return out
 
 
-def np_warp(img: np.ndarray, disp: np.ndarray, sign: int) -> np.ndarray:
-    """img (B, C, H, W), disp (B, 1, H, W); samples at x + sign * d (sign -1: left view, +1: right)."""
+def np_warp(
+    img: np.ndarray, disp: np.ndarray, sign: int, position_dtype: type[np.floating] = np.float64
+) -> np.ndarray:
+    """img (B, C, H, W), disp (B, 1, H, W); samples at x + sign * d (sign -1: left view, +1: right).
+    `position_dtype=np.float32` rounds x + sign * d to float32 first, as the TF reference does."""
     out = np.zeros(img.shape, dtype=np.float64)
-    cols = np.arange(img.shape[-1], dtype=np.float64)[None, :]
+    cols = np.arange(img.shape[-1], dtype=position_dtype)[None, :]
     for b in range(img.shape[0]):
-        coords = cols + sign * disp[b, 0].astype(np.float64)
+        coords = (cols + sign * disp[b, 0].astype(position_dtype)).astype(np.float64)
         out[b] = np_reference_sampler(img[b].transpose(1, 2, 0), coords).transpose(2, 0, 1)
     return out
 
@@ -203,6 +206,19 @@ def test_warp_matches_numpy_reference_sampler(warp, sign: int) -> None:
     np.testing.assert_allclose(out.numpy(), expected, rtol=0, atol=2e-6)
 
 
+def test_warp_integer_columns_are_closer_to_exact_than_float32_positions() -> None:
+    """The documented deviation: x0 = j + floor(d) in integers, f from d alone. At 1280 columns the
+    reference's float32 x = j + d rounds by up to ~6e-5 px; ours stays at float32 noise of the result."""
+    width = 1280
+    img = _random_image(13, (1, 4, 3, width))
+    disp = np.random.default_rng(14).uniform(0.0, 200.0, (1, 1, 3, width)).astype(np.float32)
+    exact = np_warp(img.numpy(), disp, +1)
+    ours = np.abs(warp_right(img, torch.from_numpy(disp)).numpy() - exact).max()
+    float32_positions = np.abs(np_warp(img.numpy(), disp, +1, np.float32) - exact).max()
+    assert ours <= 1e-6
+    assert float32_positions >= 10 * ours
+
+
 def test_warp_borders() -> None:
     img = _random_image(6, (1, 2, 4, 8))
     width = 8
@@ -280,6 +296,16 @@ def test_correlation_matches_naive_loop() -> None:
     np.testing.assert_allclose(out.numpy(), np_correlation(x, y, 20), rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("width", [64, 150, 200])
+def test_correlation_across_blocks_matches_naive_loop(width: int) -> None:
+    """Widths of one, several and a partial last block of the batched-matmul formulation."""
+    rng = np.random.default_rng(15)
+    x = rng.standard_normal((2, 5, 3, width)).astype(np.float32)
+    y = rng.standard_normal((2, 5, 3, width)).astype(np.float32)
+    out = correlation_1d(torch.from_numpy(x), torch.from_numpy(y), max_disp=20)
+    np.testing.assert_allclose(out.numpy(), np_correlation(x, y, 20), rtol=1e-5, atol=1e-6)
+
+
 def test_correlation_channel_order_is_minus_to_plus() -> None:
     # y = x shifted left by 3 (y(c) = x(c + 3)): x(c) . y(c + i) peaks at i = -3, channel 20 - 3 = 17
     rng = np.random.default_rng(11)
@@ -312,7 +338,7 @@ def test_resize_bilinear_tf_known_answer_and_not_half_pixel() -> None:
     assert resize_bilinear_tf(x, (1, 2)) is x
 
 
-def test_warp_under_bf16_autocast_keeps_float32_positions() -> None:
+def test_warp_under_bf16_autocast_keeps_exact_columns() -> None:
     """bf16 cannot hold column indices > 256; the warp must still sample the right columns (CUDA training)."""
     img = torch.rand(1, 4, 3, 640)
     disp = torch.full((1, 1, 3, 640), 0.5)

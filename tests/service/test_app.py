@@ -186,6 +186,7 @@ def test_model_route_reports_metadata_providers_and_threads(client: TestClient, 
     assert info["net_height"] == int(metadata["mrm.net_height"])
     assert info["net_width"] == int(metadata["mrm.net_width"])
     assert info["provider"] == "CPUExecutionProvider" and info["providers"] == ["CPUExecutionProvider"]
+    assert info["precision"] == "f32"
     assert info["threads"] >= 1 and info["load_s"] > 0
 
 

@@ -30,6 +30,7 @@ def test_defaults_without_environment_or_flags(monkeypatch: pytest.MonkeyPatch) 
         monkeypatch.delenv(name, raising=False)
     settings = settings_from(build_parser().parse_args([]))
     assert (settings.host, settings.port, settings.provider) == ("127.0.0.1", 8000, "auto")
+    assert settings.precision == "auto"
     assert settings.model_path == Path("/models/monoresmatch.onnx")
 
 
@@ -40,6 +41,8 @@ def test_defaults_without_environment_or_flags(monkeypatch: pytest.MonkeyPatch) 
         (["--queue-size", "-1"], {}, "queue_size"),
         ([], {"MRM_TIMEOUT_S": "soon"}, "timeout_s"),
         (["--provider", "gpu"], {}, "invalid choice"),
+        (["--precision", "fp8"], {}, "invalid choice"),
+        ([], {"MRM_PRECISION": "int4"}, "precision"),
         (["--max-pixels", "many"], {}, "invalid int value"),
     ],
 )

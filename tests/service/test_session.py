@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -16,8 +17,11 @@ from service.session import (
     DepthSession,
     SessionConfig,
     available_cores,
+    cpu_flags,
     load_session,
+    openvino_provider_options,
     parse_metadata,
+    resolve_precision,
 )
 from tests.service.conftest import NET_SIZE, ReferenceDisparities, Variant
 
@@ -82,12 +86,61 @@ def test_cpu_provider_with_threads_defaulting_to_the_cores(
 def test_auto_prefers_openvino_and_agrees_with_cpu(
     model_path: Path, variants: dict[str, Variant], reference: ReferenceDisparities
 ) -> None:
+    """Provider choice and the numbers of the OpenVINO path in f32. (This random-init fixture's disparities are
+    ~5e-4 px, on which a bf16 relative error means nothing: bf16 accuracy is tested on the golden-recipe
+    network at 384x1280 in tests/export/test_reduced_precision.py.)"""
     auto = load_session(model_path, SessionConfig(provider="auto"), warmup_runs=1)
-    assert auto.provider == OPENVINO_EP
+    assert auto.provider == OPENVINO_EP and auto.precision == resolve_precision("auto")
+    exact = load_session(model_path, SessionConfig(provider="auto", precision="f32"))
     cpu = reference["kitti.png"]
-    ov = auto.predict(variants["kitti.png"].expected_rgb)
-    # OpenVINO may run in bf16 on AMX CPUs: agreement within a few percent of the disparity range.
-    assert np.abs(ov - cpu).mean() <= 0.03 * (np.abs(cpu).mean() + 1e-3)
+    ov = exact.predict(variants["kitti.png"].expected_rgb)
+    np.testing.assert_allclose(ov, cpu, rtol=0, atol=1e-4 * float(np.abs(cpu).max()))
+
+
+def test_precision_auto_is_bf16_only_where_the_cpu_runs_it(tmp_path: Path) -> None:
+    assert resolve_precision("auto", frozenset({"avx512f", "amx_bf16"})) == "bf16"
+    assert resolve_precision("auto", frozenset({"avx512f", "avx512_bf16"})) == "bf16"
+    assert resolve_precision("auto", frozenset({"avx2", "avx512f"})) == "f32"
+    assert resolve_precision("f32", frozenset({"amx_bf16"})) == "f32"
+    assert resolve_precision("bf16", frozenset()) == "bf16"
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text("processor\t: 0\nflags\t\t: fpu sse2 avx512f amx_bf16\nbugs\t\t: spectre\n")
+    assert cpu_flags(cpuinfo) == frozenset({"fpu", "sse2", "avx512f", "amx_bf16"})
+    assert cpu_flags(tmp_path / "absent") == frozenset()
+
+
+def test_openvino_options_fix_the_batch_and_carry_the_precision() -> None:
+    options = openvino_provider_options(3, "bf16")
+    assert options["num_of_threads"] == "3" and options["num_streams"] == "1"
+    assert json.loads(options["load_config"]) == {"CPU": {"INFERENCE_PRECISION_HINT": "bf16"}}
+    assert options["reshape_input"].startswith("image[1,1..")
+    assert openvino_provider_options(2, "f32", {"num_streams": "2"})["num_streams"] == "2"  # overrides win
+
+
+def test_cpu_provider_reports_f32(cpu_session: DepthSession) -> None:
+    assert cpu_session.precision == "f32"
+
+
+@pytest.mark.skipif(not HAS_OPENVINO, reason="this onnxruntime build has no OpenVINO execution provider")
+def test_openvino_session_serves_any_size_and_batches(
+    model_path: Path, reference: ReferenceDisparities, variants: dict[str, Variant]
+) -> None:
+    """Compiled for N = 1 with dynamic H, W: every size gives the CPU answer, a batch runs image by image."""
+    session = load_session(model_path, SessionConfig(provider="openvino", precision="f32"))
+    assert (session.provider, session.precision) == (OPENVINO_EP, "f32")
+    names = ("kitti.png", "small_64x20.png")
+    images = [np.ascontiguousarray(variants[name].expected_rgb) for name in names]
+    for name, rgb in zip(names, images, strict=True):
+        disp_px = session.predict(rgb)
+        assert disp_px.shape == rgb.shape[:2]
+        np.testing.assert_allclose(
+            disp_px, reference[name], rtol=0, atol=1e-4 * float(np.abs(reference[name]).max())
+        )
+    batch = np.stack([images[0], images[0][::-1].copy()])
+    out = session.predict_batch(batch)
+    assert out.shape == batch.shape[:3]
+    np.testing.assert_array_equal(out[0], session.predict(images[0]))
+    assert load_session(model_path, SessionConfig(provider="openvino", precision="bf16")).precision == "bf16"
 
 
 @pytest.mark.skipif(not HAS_OPENVINO, reason="this onnxruntime build has no OpenVINO execution provider")
