@@ -22,9 +22,8 @@ HEADS = {f"disp{k}_loss{k}" for k in range(7)} | {"r_res0", "r_res1", "r_res2"}
 DISP_TOL = 2e-4
 FEATURE_TOL = 1e-4
 WARPED_TOL = 1e-3
-WARP_EXACT_TOL = (
-    2e-5  # our warp fed the golden inputs (8.7e-6 measured); see test_refinement_intermediates_match
-)
+#: our warp fed the golden inputs (8.7e-6 measured); see test_refinement_intermediates_match
+WARP_EXACT_TOL = 2e-5
 
 
 def recipe_weights(seed: int, head_bias: float) -> dict[str, np.ndarray]:
