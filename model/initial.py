@@ -71,7 +71,7 @@ class InitialDisparityEstimator(nn.Module):
         for s in range(5, -1, -1):
             up = getattr(self, f"upconv{s}")(x)  # (B, C_s, H/2^s, W/2^s)
             updisp = getattr(self, f"updisp{s + 1}")(disp)  # (B, 1, H/2^s, W/2^s)
-            x = getattr(self, f"iconv{s}").forward_cat([up, updisp, skip_for[s]])  # conv of their concat
+            x = getattr(self, f"iconv{s}")([up, updisp, skip_for[s]])  # conv of their concat
             disp = getattr(self, f"disp{s}")(x)  # (B, 2, H/2^s, W/2^s) px@s
             disps.append(disp)
         return tuple(reversed(disps))  # disp0 .. disp6

@@ -1,6 +1,6 @@
 """Shared layers that reproduce the reference TensorFlow ops exactly (spec §0).
 
-- `ConvReLU`: `tf.nn.conv2d(padding='SAME')` + bias + ReLU (`forward_cat` for a conv of a channel concat). TF 'SAME' pads asymmetrically for stride 2
+- `ConvReLU`: `tf.nn.conv2d(padding='SAME')` + bias + ReLU (also of a channel concat's parts). TF 'SAME' pads asymmetrically for stride 2
   (k=7 -> (2, 3), k=5 -> (1, 2), k=3 -> (0, 1)), so the padding is an explicit `F.pad` before a conv with
   padding=0; that is what makes the authors' released weights give identical outputs once imported.
 - `DeconvReLU`: `tf.nn.conv2d_transpose(padding='SAME')` with output forced to input*stride + bias + ReLU;
@@ -69,21 +69,25 @@ class ConvReLU(nn.Conv2d):
             return F.conv2d(x, weight, bias, self.stride, padding=before)
         return F.conv2d(F.pad(x, self.tf_pad), weight, bias, self.stride)
 
-    def forward(self, x: Tensor) -> Tensor:
-        return F.relu(self._conv_same(x, self.weight, self.bias))
+    def forward(self, x: Tensor | Sequence[Tensor]) -> Tensor:
+        """x: (B, cin, H, W), or the parts of a channel concat, `[a, b, ...]` = `torch.cat([a, b, ...], 1)`.
 
-    def forward_cat(self, parts: Sequence[Tensor]) -> Tensor:
-        """`self(torch.cat(parts, dim=1))` without building the concatenation: the sum of each part's
-        convolution with its slice of the input channels (bias once), then ReLU. Same result to float
-        rounding (~1e-7 relative). Why: the reference concatenates few-channel disparities with features
-        (66 = 32 + 2 + 32 channels at full resolution); on OpenVINO bf16 such a concat runs a reference
-        kernel and the conv over the misaligned channel count runs ~10x below the AMX rate, while the
-        per-part convs are aligned and their sums fuse into the convolutions (2x the refinement's speed).
+        Parts are never concatenated: the result is the sum of each part's convolution with its slice of the
+        input channels (bias once), then ReLU, equal to the conv of the concat to float rounding (~1e-7
+        relative). Why: the reference concatenates few-channel disparities with features (66 = 32 + 2 + 32
+        channels at full resolution); on OpenVINO bf16 such a concat ran a reference kernel and the conv over
+        the misaligned channel count ~17x below the AMX rate; per-part convs are aligned and their sums fuse
+        into the convolutions (-14 % on the whole graph with OpenVINO 2026.4, neutral on 2025.4).
+        Called through the module (not a helper method) so exported nodes keep this layer's scope name.
         """
+        if isinstance(x, Tensor):
+            return F.relu(self._conv_same(x, self.weight, self.bias))
         start = 0
         out: Tensor | None = None
-        for part in parts:
-            stop = start + part.shape[1]
+        for part in x:
+            # a Python int: channel counts are static, so an exported graph slices the weight at export time
+            # (constant-folded) instead of at run time from the part's shape
+            stop = start + int(part.shape[1])
             bias = self.bias if out is None else None
             y = self._conv_same(part, self.weight[:, start:stop], bias)
             out = y if out is None else out + y

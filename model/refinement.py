@@ -65,16 +65,16 @@ class DisparityRefinement(nn.Module):
     ) -> tuple[Tensor, Tensor, Tensor]:
         disp0, disp1, disp2 = initial_px[0], initial_px[1], initial_px[2]
         warped = self.warped_inputs(features, disp0, disp1)
-        r_conv0 = self.r_conv0.forward_cat([warped.e_l, disp0, features.f0])  # (B, 32, H, W)
+        r_conv0 = self.r_conv0([warped.e_l, disp0, features.f0])  # (B, 32, H, W)
         r_conv1 = self.r_conv1(r_conv0)  # (B, 64, H/2, W/2)
         corr = correlation_1d(
             self.c_conv1a(features.f1), self.c_conv1b(warped.conv1b), self.corr_max_disp
         )  # (B, 41, H/2, W/2)
-        r_conv1_1 = self.r_conv1_1.forward_cat([corr, r_conv1])  # (B, 64, H/2, W/2)
+        r_conv1_1 = self.r_conv1_1([corr, r_conv1])  # (B, 64, H/2, W/2)
         r_conv2_1 = self.r_conv2_1(self.r_conv2(r_conv1_1))  # (B, 128, H/4, W/4)
-        r_res2 = self.r_res2.forward_cat([r_conv2_1, disp2])  # (B, 1, H/4, W/4) px@2
-        r_iconv1 = self.r_iconv1.forward_cat([self.r_upconv1(r_conv2_1), self.upres2(r_res2), r_conv1_1])
-        r_res1 = self.r_res1.forward_cat([r_iconv1, disp1])  # (B, 1, H/2, W/2) px@1
-        r_iconv0 = self.r_iconv0.forward_cat([self.r_upconv0(r_iconv1), self.upres1(r_res1), r_conv0])
-        r_res0 = self.r_res0.forward_cat([r_iconv0, disp0])  # (B, 1, H, W) px@0
+        r_res2 = self.r_res2([r_conv2_1, disp2])  # (B, 1, H/4, W/4) px@2
+        r_iconv1 = self.r_iconv1([self.r_upconv1(r_conv2_1), self.upres2(r_res2), r_conv1_1])
+        r_res1 = self.r_res1([r_iconv1, disp1])  # (B, 1, H/2, W/2) px@1
+        r_iconv0 = self.r_iconv0([self.r_upconv0(r_iconv1), self.upres1(r_res1), r_conv0])
+        r_res0 = self.r_res0([r_iconv0, disp0])  # (B, 1, H, W) px@0
         return r_res0, r_res1, r_res2

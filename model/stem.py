@@ -38,5 +38,5 @@ class FeatureExtractor(nn.Module):
         conv1 = self.conv1(image)  # (B, 64, H/2, W/2)
         conv2 = self.conv2(conv1)  # (B, 128, H/4, W/4)
         # 1x1 conv of cat[up_conv1, up_conv2] (B, 64, H, W), without materialising the concat
-        fused = self.up_conv12.forward_cat([self.up_conv1(conv1), self.up_conv2(conv2)])
+        fused = self.up_conv12([self.up_conv1(conv1), self.up_conv2(conv2)])
         return StemFeatures(f0=fused, f1=conv1, f2=conv2)

@@ -18,7 +18,7 @@ from export import bench
 from tests.conftest import KITTI_LEFT
 
 NET_SIZE = (64, 128)
-#: torch.utils.flop_counter of the paper's network at 384x1280 (every layer scales with the area).
+#: torch.utils.flop_counter of the paper's convolutions and deconvolutions at 384x1280 (they scale with the area).
 GFLOP_384x1280 = 242.98712832
 
 
@@ -113,8 +113,12 @@ def test_json_has_every_configuration_threads_and_flip(report: dict) -> None:
 
 def test_derived_figures_come_from_the_measured_numbers(report: dict) -> None:
     floor = report["floor"]
-    # The FLOP count at 64x128 is the 384x1280 count scaled by the area (all layers are convolutions).
-    assert floor["gflop_per_pass"] == pytest.approx(GFLOP_384x1280 * (64 * 128) / (384 * 1280), rel=1e-9)
+    # The FLOP count at 64x128: the convolutions' 384x1280 count scaled by the area, plus the correlation's
+    # matrix products (model.layers.correlation_1d), which do not scale with it: at H/2 x W/2 = 32 x 64 one
+    # 64-column block per row against its 104-column window, 16 channels.
+    correlation = 2 * 32 * 64 * 104 * 16 / 1e9
+    expected = GFLOP_384x1280 * (64 * 128) / (384 * 1280) + correlation
+    assert floor["gflop_per_pass"] == pytest.approx(expected, rel=1e-9)
     for threads, samples in floor["gemm_samples_s"].items():
         rate = 2 * 128**3 / float(np.median(samples)) / 1e12
         assert floor["gemm_tflops"][threads] == pytest.approx(rate, rel=1e-12)
@@ -151,7 +155,7 @@ def test_table_lists_the_floor_and_one_line_per_figure(models: dict[str, Path], 
     text = capsys.readouterr().out
     lines = text.splitlines()
     assert lines[0].startswith("$ mrm-bench --model ")
-    assert any(line.startswith("network: 4.05 GFLOP per pass at 64x128") for line in lines)
+    assert any(line.startswith("network: 4.06 GFLOP per pass at 64x128") for line in lines)
     assert sum(line.startswith("bf16 GEMM 128x128") for line in lines) == 2  # 1 and 2 threads
     header = next(i for i, line in enumerate(lines) if line.startswith("config"))
     for column in ("p50 s", "p95 s", "floor s", "p50/flr", "rel err"):

@@ -53,7 +53,11 @@ def test_int8_model_quantizes_convs_and_keeps_heads_and_post_processing_float(qu
     int8_convs = [n for n in convs if n.input[0] in dequantized]
     assert len(int8_convs) >= 20
     heads = [n for n in convs if n.name.startswith(FLOAT_MODULES)]
-    assert len(heads) == 12  # disp0..6, r_res0..2, c_conv1a/b
+    # disp0..6, c_conv1a/b: one Conv each; r_res0..2 convolve cat[features, disparity] as two per-part Convs
+    assert {prefix for prefix in FLOAT_MODULES if any(n.name.startswith(prefix) for n in heads)} == set(
+        FLOAT_MODULES
+    )
+    assert len(heads) == 9 + 3 * 2
     initializers = {t.name for t in model.graph.initializer}
     for node in heads:  # float weights and bias, float arithmetic, and the output (px) is never quantized
         assert set(node.input[1:]) <= initializers, node.name

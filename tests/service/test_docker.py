@@ -18,6 +18,7 @@ import httpx
 import pytest
 from PIL import Image
 
+from service.session import resolve_precision
 from tests.conftest import KITTI_LEFT, REPO, SHARED
 from tests.service.conftest import free_port
 
@@ -119,6 +120,7 @@ def test_image_runs_non_root_and_serves_a_16_bit_png_of_the_right_size(image: st
         assert png.mode == "I;16" and png.size == (1242, 375)
         info = httpx.get(f"{base_url}/v1/model", timeout=10).json()
         assert info["provider"] == "OpenVINOExecutionProvider"  # the image ships the fast path
+        assert info["precision"] == resolve_precision("auto")  # bf16 on this AMX machine
     finally:
         _run("bash", str(CONTAINER / "stop-image.sh"), found["CONTAINER"], found["PID"], timeout_s=120)
 
