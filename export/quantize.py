@@ -24,9 +24,10 @@ held-out KITTI frames, mean relative error 1.0e-3, p99 3.6e-3, max |diff| 0.04 p
 ConvTransposes (~30 % of the time) and the Quantize/Dequantize/Transpose glue around the float ops eat most of
 it) and none on the OpenVINO EP (x0.95-1.01; quantizing the ConvTransposes too did not help either). With the
 reference initialisation (disparities ~0.01 px) the relative error is 5 % mean: rounding against nearly nothing.
-On the bf16-ready graph (issue 7; convs of channel concats split per part, so 53 Convs are quantized) the
-single pass through the OpenVINO EP with bf16 took 0.90 s int8 vs 0.29 s for the plain bf16 graph in the
-same process (mean rel error 3.8e-3): on this stack int8 is not the fast path.
+On the bf16-ready graph (issue 7; convs of channel concats split per part, 49 Convs quantized; mean rel error
+1.1e-3) the single pass through the OpenVINO EP with bf16 took 0.516 s int8 vs 0.488 s for the plain bf16
+graph in the same process (median of 14, machine under some load), x1.5 over fp32 on either EP: on this stack
+int8 is not faster than bf16.
 Calibration at 384x1280 peaks at ~6 GB of RAM (onnxruntime's calibrator runs an unoptimised graph).
 
 Error: per pixel |d_int8 - d_fp32| / max(|d_fp32|, 1 % of that image's max |d_fp32|) (the floor keeps near-zero
