@@ -259,7 +259,7 @@ def test_graph_that_disagrees_with_pytorch_fails_and_writes_nothing(
     def finalize_then_corrupt(path: Path, metadata) -> None:
         finalize(path, metadata)
         model = onnx.load(str(path))
-        (weight,) = [t for t in model.graph.initializer if t.name == "network.refinement.r_res0.weight"]
+        (weight,) = [t for t in model.graph.initializer if t.name == "network.refinement.r_conv2_1.weight"]
         weight.CopyFrom(onnx.numpy_helper.from_array(onnx.numpy_helper.to_array(weight) * 1.01, weight.name))
         onnx.save(model, str(path))
 
