@@ -756,8 +756,13 @@ def _train(config: TrainConfig, resume: Resume | None, ddp: Distributed, device:
         LOG.warning("interrupted during step %d; last checkpoint: %s", step + 1, checkpoints.last_saved)
         return 130
     finally:
-        # Drop the only reference to the loader iterator: its workers ignore SIGTERM and must be shut down
-        # now, not left to an interpreter exit that would wait for them.
+        # Shut the loader's workers down now: they ignore SIGTERM, so one left running (its iterator kept
+        # alive by the traceback of a worker error, until a garbage collection that may never come) makes
+        # the interpreter's exit wait for it forever. torch has no public close(); `_shutdown_workers` is
+        # what the iterator's own __del__ calls (absent for num_workers=0).
+        shutdown = getattr(batches, "_shutdown_workers", None)
+        if shutdown is not None:
+            shutdown()
         del batches
         bar.close()
         if log is not None:

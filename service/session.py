@@ -85,10 +85,10 @@ class SessionConfig:
 
     `provider`: `auto` tries OpenVINO first and falls back to the plain CPU provider when it is absent or fails
     to load or to run the warm-up; `openvino` fails instead of falling back. `threads`: intra-op threads of
-    either provider, 0 = the cores available. `openvino_options`: OpenVINO EP provider options on top of
-    device_type=CPU and num_of_threads; they override the defaults below. `precision`: OpenVINO's
-    INFERENCE_PRECISION_HINT (auto = bf16 where the CPU runs it natively, `resolve_precision`). `session_config`: onnxruntime session config entries
-    (`SessionOptions.add_session_config_entry`, e.g. `session.intra_op.allow_spinning`).
+    either provider, 0 = the cores available. `precision`: OpenVINO's INFERENCE_PRECISION_HINT (auto = bf16
+    where the CPU runs it natively, `resolve_precision`). `openvino_options`: OpenVINO EP provider options,
+    overriding the service's (`openvino_provider_options`). `session_config`: onnxruntime session config
+    entries (`SessionOptions.add_session_config_entry`, e.g. `session.intra_op.allow_spinning`).
     """
 
     provider: Provider = "auto"

@@ -214,6 +214,8 @@ def test_data_errors_name_the_file_and_line(
     assert main([*argv, *SMALL, "--batch-size", "1"]) == 1
     line = one_line(capsys.readouterr().err)
     assert f"{tmp_path / 'list2.txt'}:1: cannot use the right proxy {tmp_path / 'broken.png'}" in line
+    # the failed run's loader worker is gone (a live one ignores SIGTERM and hangs the interpreter's exit)
+    assert multiprocessing.active_children() == []
 
 
 # ---------------------------------------------------------------------------------------------------------
