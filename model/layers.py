@@ -1,8 +1,9 @@
 """Shared layers that reproduce the reference TensorFlow ops exactly (spec §0).
 
-- `ConvReLU`: `tf.nn.conv2d(padding='SAME')` + bias + ReLU (also of a channel concat's parts). TF 'SAME' pads asymmetrically for stride 2
-  (k=7 -> (2, 3), k=5 -> (1, 2), k=3 -> (0, 1)), so the padding is an explicit `F.pad` before a conv with
-  padding=0; that is what makes the authors' released weights give identical outputs once imported.
+- `ConvReLU`: `tf.nn.conv2d(padding='SAME')` + bias + ReLU, also of the parts of a channel concat. TF 'SAME'
+  pads asymmetrically for stride 2 (k=7 -> (2, 3), k=5 -> (1, 2), k=3 -> (0, 1)), so there the padding is an
+  explicit `F.pad` before a conv with padding=0 (stride 1 is symmetric: the conv's own padding); that is what
+  makes the authors' released weights give identical outputs once imported.
 - `DeconvReLU`: `tf.nn.conv2d_transpose(padding='SAME')` with output forced to input*stride + bias + ReLU;
   for (k=4, s=2) and (k=8, s=4) this is `ConvTranspose2d(padding=(k - s) // 2)` exactly.
 - `warp_left` / `warp_right`: the reference `bilinear_sampler.py` (x - d and x + d, d in pixels), including

@@ -21,13 +21,9 @@ def main(argv: list[str]) -> int:
         logging.error("usage: python scripts/recipe_checkpoint.py OUT.pt")
         return 2
     sys.path.insert(0, str(REPO))
-    from model.checkpoint import save_checkpoint
-    from model.network import ModelConfig, build_model
-    from tests.model.test_golden import load_recipe
+    from tests.model.test_golden import write_recipe_checkpoint
 
-    network = build_model().eval()
-    load_recipe(network, head_bias=4.0)
-    save_checkpoint(Path(argv[0]), network, ModelConfig(), trained=False, source="golden recipe, SEED=1000")
+    write_recipe_checkpoint(Path(argv[0]))
     logging.info("wrote %s (UNTRAINED: golden recipe weights)", argv[0])
     return 0
 

@@ -261,7 +261,9 @@ def _candidates(provider: Provider) -> list[str]:
     return [name]
 
 
-def _create(path: Path, provider: str, threads: int, config: SessionConfig) -> ort.InferenceSession:
+def _create(
+    path: Path, provider: str, threads: int, precision: str, config: SessionConfig
+) -> ort.InferenceSession:
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
@@ -274,9 +276,7 @@ def _create(path: Path, provider: str, threads: int, config: SessionConfig) -> o
         options.add_session_config_entry(key, value)
     providers: Sequence[str | tuple[str, dict[str, str]]]
     if provider == OPENVINO_EP:
-        ov_options = openvino_provider_options(
-            threads, resolve_precision(config.precision), config.openvino_options
-        )
+        ov_options = openvino_provider_options(threads, precision, config.openvino_options)
         providers = [(OPENVINO_EP, ov_options), CPU_EP]
     else:
         providers = [CPU_EP]
@@ -289,12 +289,14 @@ def _create(path: Path, provider: str, threads: int, config: SessionConfig) -> o
     return session
 
 
-def _open(path: Path, provider: str, threads: int, config: SessionConfig, warmup_runs: int) -> DepthSession:
+def _open(
+    path: Path, provider: str, threads: int, precision: str, config: SessionConfig, warmup_runs: int
+) -> DepthSession:
     start = time.perf_counter()
-    session = _create(path, provider, threads, config)
+    session = _create(path, provider, threads, precision, config)
     _check_io(session)
     info = parse_metadata(session.get_modelmeta().custom_metadata_map)
-    depth_session = DepthSession(session, info, path, threads, resolve_precision(config.precision))
+    depth_session = DepthSession(session, info, path, threads, precision)
     warm_s = depth_session.warm_up(warmup_runs)
     log.info(
         "loaded %s (%s) on %s (%s), %d threads, in %.2f s (warm-up: %d runs, %.2f s)",
@@ -319,10 +321,11 @@ def load_session(path: Path, config: SessionConfig, warmup_runs: int = 0) -> Dep
     if not path.is_file():
         raise ModelLoadError(f"model file not found: {path}")
     threads = config.threads or available_cores()
+    precision = resolve_precision(config.precision)
     failures: list[str] = []
     for provider in _candidates(config.provider):
         try:
-            depth_session = _open(path, provider, threads, config, warmup_runs)
+            depth_session = _open(path, provider, threads, precision, config, warmup_runs)
         except ModelLoadError:
             raise
         except Exception as exc:  # onnxruntime raises its own exception types (Fail, InvalidProtobuf, ...)

@@ -44,17 +44,13 @@ THREADS = len(os.sched_getaffinity(0))
 @pytest.fixture(scope="module")
 def fp32_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from export.onnx_export import export_model
-    from model.checkpoint import save_checkpoint
-    from model.network import ModelConfig, build_model
-    from tests.model.test_golden import load_recipe
+    from tests.model.test_golden import write_recipe_checkpoint
 
     missing = [p for p in (*CALIBRATION, *EVALUATION) if not p.is_file()]
     if missing:
         pytest.fail(f"real test data missing: {missing[0]}")
     folder = tmp_path_factory.mktemp("precision")
-    network = build_model().eval()
-    load_recipe(network, head_bias=4.0)
-    save_checkpoint(folder / "recipe.pt", network, ModelConfig(), trained=False, source="golden recipe")
+    write_recipe_checkpoint(folder / "recipe.pt")
     path = folder / "fp32-noflip.onnx"
     export_model(
         path, checkpoint=folder / "recipe.pt", net_size=NET_SIZE, flip=False, verify_images=[KITTI_LEFT]

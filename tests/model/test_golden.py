@@ -6,13 +6,16 @@ Weights follow the golden README's recipe exactly; thresholds are the README's r
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
 
 from model import build_model
+from model.checkpoint import save_checkpoint
 from model.layers import correlation_1d
-from model.network import MonoResMatch
+from model.network import ModelConfig, MonoResMatch
 from model.stem import StemFeatures
 from model.tf_names import TF_TO_TORCH_PERMUTATION, read_variable_table, tf_variable_name
 from tests.conftest import REFERENCE
@@ -50,6 +53,14 @@ def load_recipe(net: MonoResMatch, head_bias: float) -> None:
         state[key] = tf_value.permute(*TF_TO_TORCH_PERMUTATION) if tf_value.ndim == 4 else tf_value
         assert state[key].shape == value.shape, key
     net.load_state_dict(state)
+
+
+def write_recipe_checkpoint(path: Path) -> None:
+    """An UNTRAINED checkpoint of the recipe network (SEED = 1000, head bias 4 px: disparities of several px),
+    for benchmarks and reduced-precision checks (`scripts/recipe_checkpoint.py`)."""
+    network = build_model().eval()
+    load_recipe(network, head_bias=4.0)
+    save_checkpoint(path, network, ModelConfig(), trained=False, source="golden recipe, SEED=1000")
 
 
 def nchw(a: np.ndarray) -> torch.Tensor:
