@@ -6,7 +6,7 @@ forward(image (N, H, W, 3) uint8 RGB, any N/H/W) -> disparity (N, H, W) float32,
 2. resize to the network size (net_h, net_w) with `resize_weights` (per axis: nearest, as the reference, unless the
    axis shrinks by more than `NEAREST_MAX_SHRINK`, then an antialiased bilinear (triangle) filter);
 3. the network on [image, fliplr(image)] as one batch of 2N (or on the image alone when `flip=False`);
-4. `refined[0]` blended with monodepth's ramp masks (`export.postprocess.FlipBlend`, spec §5);
+4. `refined[0]` blended with monodepth's ramp masks (`model.postprocess.FlipBlend`, spec §5);
 5. bilinear back to (H, W) with half-pixel centres (cv2 INTER_LINEAR) and x W / net_w (spec §7).
 
 The dynamic sizes are read from the input's shape as 0-d int64 tensors (`input_size`), so a traced export keeps
@@ -36,8 +36,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from export.postprocess import FlipBlend, arange, resize_disparity_to_input
 from model.network import SIZE_MULTIPLE
+from model.postprocess import FlipBlend, arange, resize_disparity_to_input
 
 #: Largest per-axis shrink factor (input size / network size) still resized by nearest neighbour like the
 #: reference; axes that shrink more get the antialiased filter (see the module docstring).

@@ -1,7 +1,7 @@
 """monoResMatch in PyTorch (Tosi, Aleotti, Poggi, Mattoccia, CVPR 2019).
 
 The torch-backed public API (`build_model`, `ModelConfig`, `load_checkpoint`, ...) is loaded lazily, so that
-torch-free submodules such as `model.sgm` and `model.cli_common` can be imported without torch installed.
+torch-free submodules such as `model.proxy.sgm` and `model.cli_common` can be imported without torch installed.
 """
 
 from __future__ import annotations

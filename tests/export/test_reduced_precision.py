@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from export import bench
+from benchmarks import latency as bench
 from tests.conftest import DATA, KITTI_LEFT, KITTI_RIGHT
 
 pytestmark = pytest.mark.slow

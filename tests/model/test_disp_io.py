@@ -16,8 +16,7 @@ from model.disp_io import (
     read_stereo_image,
     write_disparity_png,
 )
-
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+from tests.conftest import DATA
 
 
 def test_encode_rounds_clips_and_marks_invalid() -> None:

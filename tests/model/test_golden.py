@@ -17,7 +17,7 @@ from model.checkpoint import save_checkpoint
 from model.layers import correlation_1d
 from model.network import ModelConfig, MonoResMatch
 from model.stem import StemFeatures
-from model.tf_names import TF_TO_TORCH_PERMUTATION, read_variable_table, tf_variable_name
+from model.tf_import.names import TF_TO_TORCH_PERMUTATION, read_variable_table, tf_variable_name
 from tests.conftest import REFERENCE
 
 GOLDEN = REFERENCE / "golden" / "case_a_128x256.npz"

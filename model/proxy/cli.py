@@ -31,8 +31,14 @@ from pathlib import Path
 from typing import NamedTuple
 
 from model.cli_common import OneLineArgumentParser, fail
-from model.filelists import StereoPair, pairs_with_proxies, proxy_relpath, read_pair_list, write_train_list
-from model.sgm import MATCHERS, SGMConfig
+from model.proxy.filelists import (
+    StereoPair,
+    pairs_with_proxies,
+    proxy_relpath,
+    read_pair_list,
+    write_train_list,
+)
+from model.proxy.sgm import MATCHERS, SGMConfig
 
 PROG = "mrm-proxy"
 #: Largest exit status used for "this many pairs failed" (126+ mean other things to shells).
@@ -149,7 +155,7 @@ def _compute_and_write(
 ) -> None:
     """Read a pair, compute both proxies, write them atomically. Raises on any failure."""
     from model.disp_io import read_stereo_image, write_disparity_png
-    from model.sgm import compute_disparity_pair
+    from model.proxy.sgm import compute_disparity_pair
 
     img_l = read_stereo_image(left)
     img_r = read_stereo_image(right)
@@ -234,7 +240,7 @@ def _run_dataset(args: argparse.Namespace, config: SGMConfig) -> int:
     worker_config = config if args.workers == 1 else replace(config, threads=max(1, cpu // args.workers))
     jobs = [_Job(p, args.data_root, args.output_root, worker_config) for p in todo]
     if args.workers > 1 and len(jobs) > 1:
-        from model.sgm import warm_up
+        from model.proxy.sgm import warm_up
 
         warm_up(config)  # compile / cache the kernels once, before the workers load them
     failed = finished = 0

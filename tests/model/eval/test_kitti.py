@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from model import kitti
+from model.eval import kitti
+from tests.conftest import DATA
 
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 OBJECT = DATA / "kitti_object_lidar_sample" / "training"
 KITTI2015_CALIB = DATA / "kitti2015_stereo_sample" / "calib_raw_2011_09_26" / "calib_cam_to_cam.txt"
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from model.filelists import (
+from model.proxy.filelists import (
     StereoPair,
     pairs_with_proxies,
     parse_pair_list,

@@ -3,7 +3,7 @@
 1. TF1 checkpoints written the reference's way (`tf.compat.v1.train.Saver` in a graph with v2 behaviour
    disabled, Adam slots, beta powers, a global step created after the Saver) are imported through the CLI;
    every parameter equals its TF tensor (mapped through the table's own "spec layer" column, not through
-   `model.tf_names`), and checkpoints with a missing / an extra / a mis-shaped variable are refused.
+   `model.tf_import.names`), and checkpoints with a missing / an extra / a mis-shaped variable are refused.
 2. Layer semantics: TF's `conv2d`/`conv2d_transpose` on the imported weights == our `ConvReLU`/`DeconvReLU`.
 3. The whole network: a TF graph written here from the spec (§0-§1: 'SAME' convs, deconvs, the sampler with
    clamped corners, the correlation) on the checkpoint's weights == our network on the imported checkpoint.
@@ -29,12 +29,12 @@ import numpy as np
 import pytest
 import torch
 
-from model import tf_import
 from model.checkpoint import CheckpointError, check_state_dict, model_config_from, read_checkpoint
 from model.layers import ConvReLU, DeconvReLU, correlation_1d
 from model.network import MonoResMatch, build_model
 from model.refinement import DisparityRefinement
-from model.tf_names import read_variable_table
+from model.tf_import import importer as tf_import
+from model.tf_import.names import read_variable_table
 from tests.conftest import REFERENCE, REPO
 from tests.model.test_golden import HEADS, recipe_weights
 

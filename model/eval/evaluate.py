@@ -36,9 +36,9 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
-from model import kitti
 from model.cli_common import CliError, OneLineArgumentParser, fail, setup_logging
-from model.metrics import (
+from model.eval import kitti
+from model.eval.metrics import (
     DEPTH_METRICS,
     EvalOptions,
     d1_all,
@@ -393,8 +393,8 @@ class TorchPredictor:
             import torch
 
             import model
-            from export.postprocess import FlipBlend
             from model.checkpoint import CheckpointError
+            from model.postprocess import FlipBlend
         except ImportError as exc:
             raise CliError(f"--model .pt needs torch ({exc}); pip install 'monoresmatch[train]'") from exc
         if device == "auto":

@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from model.sgm_bench import BenchRow, format_table, load_pairs, main, run_benchmark, score
-
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+from benchmarks.sgm import BenchRow, format_table, load_pairs, main, run_benchmark, score
+from tests.conftest import DATA
 
 
 def test_score_against_hand_count() -> None:

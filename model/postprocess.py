@@ -7,7 +7,7 @@
   half-pixel centres (what `cv2.resize(..., INTER_LINEAR)` does, no antialiasing), then x W / net_width, so the
   result is disparity in pixels of the input image.
 
-`model.postprocess_np.post_process_disparity` is the numpy reference these are tested against.
+`tests.oracles.postprocess_np.post_process_disparity` is the numpy reference these are tested against.
 """
 
 from __future__ import annotations

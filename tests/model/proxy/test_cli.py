@@ -13,8 +13,8 @@ from PIL import Image
 
 from model import disp_io
 from model.disp_io import encode_disparity, read_disparity_png
-from model.proxy_cli import main
-from model.sgm import SGMConfig, compute_disparity_pair
+from model.proxy.cli import main
+from model.proxy.sgm import SGMConfig, compute_disparity_pair
 
 MAX_DISP = 16
 

@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
-from model.data import (
+from model.train.data import (
     AugmentParams,
     DataConfig,
     DataError,

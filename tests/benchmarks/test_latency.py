@@ -14,7 +14,7 @@ import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from export import bench
+from benchmarks import latency as bench
 from tests.conftest import KITTI_LEFT
 
 NET_SIZE = (64, 128)
@@ -164,7 +164,9 @@ def test_table_lists_the_floor_and_one_line_per_figure(models: dict[str, Path], 
     assert [(r[1], r[2]) for r in rows] == [("1", "on"), ("2", "on")]
     for r in rows:
         p50, flr, ratio = float(r[5]), float(r[7]), float(r[8])
-        assert ratio == pytest.approx(p50 / flr, rel=0.05, abs=0.01)  # printed with 3 and 2 decimals
+        # p50 and floor are printed with 3 decimals (±0.0005 each), the ratio with 2 (±0.005)
+        rounding = 0.005 + 0.0005 * (1 + ratio) / flr
+        assert ratio == pytest.approx(p50 / flr, abs=rounding)
 
 
 def test_http_path_runs_a_real_server(models: dict[str, Path]) -> None:

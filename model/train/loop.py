@@ -14,7 +14,7 @@ Output directory: `log.csv` (one row per step), `checkpoints/step_NNNNNNN.pt` (e
 and the last, the newest `--keep` kept; see `model.checkpoint` for the format), `tensorboard/` when the
 `tensorboard` package is installed. Only rank 0 writes.
 
-Several GPUs: `torchrun --nproc_per_node=G -m model.train ...` (or the `mrm-train` script). `--batch-size`
+Several GPUs: `torchrun --nproc_per_node=G -m model.train.loop ...` (or the `mrm-train` script). `--batch-size`
 is the global batch, split evenly over the processes, so the data stream of a step does not depend on G.
 With G > 1 berHu's threshold and the valid-pixel count are taken per process (over B/G samples), a small
 deviation from the single-process batch statistics.
@@ -55,12 +55,19 @@ from model.checkpoint import (
     save_checkpoint,
 )
 from model.cli_common import CliError, OneLineArgumentParser, setup_logging
-from model.data import DATASETS, DataConfig, DataError, DatasetName, ShardedStreamSampler, StereoProxyDataset
 from model.losses import LossConfig, MonoResMatchLoss
 from model.network import SIZE_MULTIPLE, ModelConfig, MonoResMatch, NetworkOutput, build_model
+from model.train.data import (
+    DATASETS,
+    DataConfig,
+    DataError,
+    DatasetName,
+    ShardedStreamSampler,
+    StereoProxyDataset,
+)
 
 PROG = "mrm-train"
-LOG = logging.getLogger("model.train")
+LOG = logging.getLogger("model.train.loop")
 
 #: The paper's schedule and sizes per dataset (MRM README and `main.py`).
 DATASET_DEFAULTS: dict[str, dict[str, Any]] = {

@@ -23,10 +23,18 @@ import pytest
 import torch
 from PIL import Image
 
-import model.plot_log as plot_log
-import model.train as train_module
+import model.train.loop as train_module
+import model.train.plot_log as plot_log
 from model.checkpoint import load_checkpoint, read_checkpoint
-from model.train import LOG_COLUMNS, LOSS_COLUMNS, StepLog, TrainConfig, find_checkpoint, learning_rate, main
+from model.train.loop import (
+    LOG_COLUMNS,
+    LOSS_COLUMNS,
+    StepLog,
+    TrainConfig,
+    find_checkpoint,
+    learning_rate,
+    main,
+)
 from tests.conftest import DATA
 
 KITTI = DATA / "kitti2015_stereo_sample" / "training"

@@ -1,4 +1,4 @@
-"""CPU forward benchmark of the torch network: `python -m model.forward_bench` prints a markdown table.
+"""CPU forward benchmark of the torch network: `python -m benchmarks.forward` prints a markdown table.
 
 Batch 1 at 384x1280 (KITTI test resolution) by default. Each configuration gets `warmup` untimed passes
 (oneDNN builds its primitives on the first call), then `runs` timed passes under `torch.no_grad()`; the table
@@ -37,7 +37,7 @@ from tqdm import tqdm
 from model.cli_common import OneLineArgumentParser
 from model.network import SIZE_MULTIPLE, MonoResMatch, build_model
 
-PROG = "python -m model.forward_bench"
+PROG = "python -m benchmarks.forward"
 
 
 @dataclass(frozen=True)

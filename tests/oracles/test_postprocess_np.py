@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model.postprocess_np import post_process_disparity
+from tests.oracles.postprocess_np import post_process_disparity
 
 
 def test_borders_and_middle() -> None:

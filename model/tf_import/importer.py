@@ -5,7 +5,7 @@ graph is not needed) and a text file `checkpoint` naming the latest one. A train
 entries (../shared/reference/tf_checkpoint_variables.md): the 110 model variables, an Adam slot pair
 `<var>/Adam`, `<var>/Adam_1` per variable, and `beta1_power`, `beta2_power`; no global step.
 
-The import maps each model variable onto the parameter that `model.tf_names.tf_variable_name` names (weights
+The import maps each model variable onto the parameter that `model.tf_import.names.tf_variable_name` names (weights
 `permute(3, 2, 0, 1)` for convs and deconvs alike, biases copied), skips the optimizer state (and a scalar
 `global_step`/`Variable`, should a re-saved checkpoint hold one), and refuses a checkpoint with a missing, an
 extra, a mis-shaped or a non-float32 variable, listing them. It is exact, not approximate: `ConvReLU` and
@@ -33,7 +33,7 @@ from tqdm import tqdm
 from model.checkpoint import CheckpointError, save_checkpoint
 from model.cli_common import OneLineArgumentParser, fail, setup_logging
 from model.network import ModelConfig, build_model
-from model.tf_names import TF_TO_TORCH_PERMUTATION, tf_variable_name
+from model.tf_import.names import TF_TO_TORCH_PERMUTATION, tf_variable_name
 
 PROG = "mrm-import-tf"
 TF_INSTALL_HINT = "pip install 'monoresmatch[tf-import]'"
@@ -41,7 +41,7 @@ TF_INSTALL_HINT = "pip install 'monoresmatch[tf-import]'"
 OPTIMIZER_SLOT_SUFFIXES = ("/Adam", "/Adam_1")
 #: Root-level scalars that are not model weights: Adam's power accumulators and a global step.
 NON_MODEL_SCALARS = frozenset({"beta1_power", "beta2_power", "global_step", "Variable"})
-#: Frame (height, width) the network sees per training dataset (spec §6; as `model.train.DATASET_DEFAULTS`).
+#: Frame (height, width) the network sees per training dataset (spec §6; as `model.train.loop.DATASET_DEFAULTS`).
 #: All eight released models end on KITTI, and the reference tests them at 384x1280 (spec §7).
 FRAME_HW = {"kitti": (384, 1280), "cityscapes": (512, 1024)}
 _SHARD_SUFFIX = re.compile(r"\.(index|meta|data-\d+-of-\d+)$")

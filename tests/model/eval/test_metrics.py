@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 from PIL import Image
 
-from model import kitti
-from model.metrics import (
+from model.eval import kitti
+from model.eval.metrics import (
     EvalOptions,
     compute_errors,
     d1_all,
@@ -20,8 +19,8 @@ from model.metrics import (
     garg_crop_mask,
     mean_over_images,
 )
+from tests.conftest import DATA
 
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 OBJECT = DATA / "kitti_object_lidar_sample" / "training"
 OPTIONS = EvalOptions()
 

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from model.sgm import (
+from benchmarks.sgm import load_pairs, score
+from model.proxy.sgm import (
     CENSUS_MAX_COST,
     SGMConfig,
     census_transform,
@@ -18,10 +18,7 @@ from model.sgm import (
     sgm_raw_disparities,
     to_gray,
 )
-from model.sgm_bench import load_pairs, score
-
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
-
+from tests.conftest import DATA
 
 # ------------------------------------------------------------------------------------------------------
 # numpy reference (slow, straightforward)

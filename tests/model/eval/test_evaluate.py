@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from model import kitti
-from model.evaluate import main, nearest_indices
+from model.eval import kitti
+from model.eval.evaluate import main, nearest_indices
+from tests.conftest import DATA
 
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 K2015 = DATA / "kitti2015_stereo_sample"
 K2015_CALIB = K2015 / "calib_raw_2011_09_26" / "calib_cam_to_cam.txt"
 OBJECT = DATA / "kitti_object_lidar_sample"

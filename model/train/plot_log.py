@@ -1,4 +1,4 @@
-"""Plot a training `log.csv` (written by `mrm-train`) as a PNG: `python -m model.plot_log LOG.csv OUT.png`.
+"""Plot a training `log.csv` (written by `mrm-train`) as a PNG: `python -m model.train.plot_log LOG.csv OUT.png`.
 
 Top: the total loss per step (and a running mean when there are enough steps), log scale. Bottom: the six
 loss terms, each summed over its scales, unweighted (spec §3), with the learning rate on a second axis.
@@ -16,7 +16,7 @@ import numpy as np
 
 from model.cli_common import CliError, OneLineArgumentParser
 
-PROG = "python -m model.plot_log"
+PROG = "python -m model.train.plot_log"
 TERMS = ("image", "image_refined", "smoothness", "smoothness_refined", "proxy", "proxy_refined")
 
 

@@ -2,7 +2,7 @@
 
 The network is replaced by a stand-in module whose disparity is a known function of its input, so the whole
 exported pipeline (onnxruntime, CPU EP) can be compared with: numpy nearest indexing / torch's own antialiased
-resize for the input, `model.postprocess_np.post_process_disparity` (the reference blend), `cv2.resize(INTER_LINEAR)`
+resize for the input, `tests.oracles.postprocess_np.post_process_disparity` (the reference blend), `cv2.resize(INTER_LINEAR)`
 and x W / net_w, on real KITTI frames.
 """
 
@@ -20,11 +20,11 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from export.onnx_export import read_rgb
-from export.postprocess import FlipBlend, ramp_masks, resize_disparity_to_input
 from export.wrapper import NEAREST_MAX_SHRINK, DisparityGraph, resize_to_network, resize_weights
 from model.network import NetworkOutput
-from model.postprocess_np import post_process_disparity
+from model.postprocess import FlipBlend, ramp_masks, resize_disparity_to_input
 from tests.conftest import DATA, KITTI_LEFT
+from tests.oracles.postprocess_np import post_process_disparity
 
 NET_SIZE = (384, 1280)  # the stand-in costs nothing, so the default network size is used
 OBJECT_FRAMES = DATA / "kitti_object_lidar_sample" / "training" / "image_2"

@@ -16,7 +16,7 @@ Matchers: ``sgm`` (ours), ``sgbm`` (OpenCV StereoSGBM MODE_HH through the same p
 map, LR check, speckles) and ``opencv-sgbm-left`` — a single plain ``StereoSGBM.compute`` for the left
 view only (the usual OpenCV baseline, with no right map and no LR check), which the speed target refers to.
 
-Run ``python -m model.sgm_bench`` to print the table.
+Run ``python -m benchmarks.sgm`` to print the table.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ import numpy as np
 
 from model.cli_common import OneLineArgumentParser
 from model.disp_io import read_disparity_png, read_pfm, read_stereo_image
-from model.sgm import SGMConfig, compute_disparity_pair, make_sgbm_matcher
+from model.proxy.sgm import SGMConfig, compute_disparity_pair, make_sgbm_matcher
 
 #: ``/work/shared/data`` for this checkout (``<repo>/../shared/data``).
 DEFAULT_DATA_ROOT = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -217,7 +217,7 @@ def format_table(rows: Sequence[BenchRow]) -> str:
 
 def build_parser() -> OneLineArgumentParser:
     parser = OneLineArgumentParser(
-        prog="python -m model.sgm_bench",
+        prog="python -m benchmarks.sgm",
         description="Accuracy and speed of the SGM proxy-label matchers on the sample stereo pairs.",
     )
     parser.add_argument("--data-root", type=Path, default=DEFAULT_DATA_ROOT, help="the shared/data folder")
