@@ -57,7 +57,7 @@ INPUT_NAME = "image"
 OUTPUT_NAME = "disparity"
 CPU_EP = "CPUExecutionProvider"
 OPENVINO_EP = "OpenVINOExecutionProvider"
-DATA_DIR = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA_DIR = Path(__file__).resolve().parents[1] / "tests" / "data"
 DEFAULT_IMAGE = DATA_DIR / "kitti2015_stereo_sample" / "training" / "image_2" / "000046_10.png"
 
 #: name -> (execution provider, OpenVINO inference precision hint or None, needs the int8 model)

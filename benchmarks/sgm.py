@@ -1,4 +1,4 @@
-"""Accuracy and speed of the proxy-label matchers on the sample pairs in ``../shared/data`` (torch-free).
+"""Accuracy and speed of the proxy-label matchers on the sample pairs in ``tests/data`` (torch-free).
 
 For each pair (KITTI 2015 ``000046_10`` with ``disp_occ_0`` GT, Middlebury 2003 Cones quarter size with
 ``disp_left.tif`` GT at 64 disparities, SceneFlow FlyingThings3D ``A-0032-0006`` with PFM GT) and each
@@ -34,8 +34,8 @@ from model.cli_common import OneLineArgumentParser
 from model.disp_io import read_disparity_png, read_pfm, read_stereo_image
 from model.proxy.sgm import SGMConfig, compute_disparity_pair, make_sgbm_matcher
 
-#: ``/work/shared/data`` for this checkout (``<repo>/../shared/data``).
-DEFAULT_DATA_ROOT = Path(__file__).resolve().parents[2] / "shared" / "data"
+#: The sample set this repository carries (``tests/data``, see its README).
+DEFAULT_DATA_ROOT = Path(__file__).resolve().parents[1] / "tests" / "data"
 MATCHER_NAMES = ("sgm", "sgbm", "opencv-sgbm-left")
 BASELINE = "opencv-sgbm-left"
 
@@ -68,7 +68,7 @@ class BenchRow:
 
 
 def load_pairs(data_root: Path = DEFAULT_DATA_ROOT) -> list[BenchPair]:
-    """The three sample pairs of ``data_root`` (see ``../shared/data/README.md``)."""
+    """The three sample pairs of ``data_root`` (see ``tests/data/README.md``)."""
     from PIL import Image
 
     kitti = data_root / "kitti2015_stereo_sample" / "training"
@@ -220,7 +220,12 @@ def build_parser() -> OneLineArgumentParser:
         prog="python -m benchmarks.sgm",
         description="Accuracy and speed of the SGM proxy-label matchers on the sample stereo pairs.",
     )
-    parser.add_argument("--data-root", type=Path, default=DEFAULT_DATA_ROOT, help="the shared/data folder")
+    parser.add_argument(
+        "--data-root",
+        type=Path,
+        default=DEFAULT_DATA_ROOT,
+        help="the sample-data folder (default: the repository's tests/data)",
+    )
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per matcher and pair (default 5)")
     parser.add_argument(
         "--matchers", nargs="+", choices=MATCHER_NAMES, default=list(MATCHER_NAMES), help="matchers to run"

@@ -42,7 +42,7 @@ def test_run_benchmark_rows_and_table() -> None:
     ]
     kitti = rows[0]
     assert kitti.acc3_pct >= 96.1 and kitti.density_pct >= 80.0 and kitti.median_wall_s > 0
-    # the plain OpenCV baseline reproduces the reference numbers of ../shared/data/README.md
+    # the plain OpenCV baseline reproduces the reference numbers of tests/data/README.md
     assert rows[1].acc3_pct == pytest.approx(98.1, abs=0.2) and rows[1].density_pct == pytest.approx(
         83.3, abs=0.2
     )

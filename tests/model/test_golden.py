@@ -1,4 +1,4 @@
-"""The network against the authors' own TF forward pass (../shared/reference/golden, case A, 128x256).
+"""The network against the authors' own TF forward pass (tests/data/golden, case A, 128x256).
 
 Weights follow the golden README's recipe exactly; thresholds are the README's recommended pass thresholds
 (>= 10x over float32 noise, far below what a wrong padding, sampler or ReLU gives).
@@ -18,9 +18,9 @@ from model.layers import correlation_1d
 from model.network import ModelConfig, MonoResMatch
 from model.stem import StemFeatures
 from model.tf_import.names import TF_TO_TORCH_PERMUTATION, read_variable_table, tf_variable_name
-from tests.conftest import REFERENCE
+from tests.conftest import GOLDEN as GOLDEN_DIR
 
-GOLDEN = REFERENCE / "golden" / "case_a_128x256.npz"
+GOLDEN = GOLDEN_DIR / "case_a_128x256.npz"
 HEADS = {f"disp{k}_loss{k}" for k in range(7)} | {"r_res0", "r_res1", "r_res2"}
 DISP_TOL = 2e-4
 FEATURE_TOL = 1e-4
@@ -30,7 +30,7 @@ WARP_EXACT_TOL = 2e-5
 
 
 def recipe_weights(seed: int, head_bias: float) -> dict[str, np.ndarray]:
-    table = read_variable_table((REFERENCE / "tf_checkpoint_variables.md").read_text())
+    table = read_variable_table((GOLDEN_DIR / "tf_checkpoint_variables.md").read_text())
     out: dict[str, np.ndarray] = {}
     for i, (name, shape) in enumerate(table):
         rng = np.random.default_rng(seed + i)

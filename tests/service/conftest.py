@@ -184,7 +184,7 @@ def _write_variants(folder: Path) -> dict[str, Variant]:
 
 
 @pytest.fixture(scope="session")
-def variants(tmp_path_factory: pytest.TempPathFactory, shared_data: Path) -> dict[str, Variant]:
+def variants(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Variant]:
     """Real KITTI images in every supported format and pixel layout, with their expected RGB."""
     return _write_variants(tmp_path_factory.mktemp("images"))
 

@@ -19,10 +19,11 @@ import pytest
 from PIL import Image
 
 from service.session import resolve_precision
-from tests.conftest import KITTI_LEFT, REPO, SHARED
+from tests.conftest import KITTI_LEFT, REPO
 from tests.service.conftest import free_port
 
-CONTAINER = SHARED / "container"
+#: The team's buildah stand-in for a Docker engine (the only thing a test may take from beside the clone).
+CONTAINER = REPO.parent / "shared" / "container"
 TAG = "localhost/monoresmatch-serve:test"
 
 pytestmark = pytest.mark.slow

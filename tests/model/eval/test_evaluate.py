@@ -1,4 +1,4 @@
-"""`mrm-evaluate --predictions` end to end on the real KITTI samples of ../shared/data."""
+"""`mrm-evaluate --predictions` end to end on the real KITTI samples of tests/data."""
 
 from __future__ import annotations
 

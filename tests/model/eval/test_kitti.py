@@ -1,4 +1,4 @@
-"""KITTI calibration, Velodyne projection and list parsing, checked on the real samples in ../shared/data."""
+"""KITTI calibration, Velodyne projection and list parsing, checked on the real samples in tests/data."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ def _image_shape(frame: str) -> tuple[int, int]:
         return im.size[1], im.size[0]
 
 
-# README of ../shared/data: pixels with a projected point and their depth range (metres).
+# README of tests/data: pixels with a projected point and their depth range (metres).
 @pytest.mark.parametrize(
     ("frame", "n_px", "min_m", "max_m"),
     [("000000", 20209, 4.22, 72.73), ("000001", 18600, 4.77, 76.73), ("000002", 20164, 4.50, 79.21)],

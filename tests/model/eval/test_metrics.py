@@ -1,4 +1,4 @@
-"""Depth metrics and D1-all: known answers, and the real LiDAR GT of ../shared/data."""
+"""Depth metrics and D1-all: known answers, and the real LiDAR GT of tests/data."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""`mrm-import-tf` against TensorFlow itself (issue 8).
+"""`mrm-import-tf` against TensorFlow itself .
 
 1. TF1 checkpoints written the reference's way (`tf.compat.v1.train.Saver` in a graph with v2 behaviour
    disabled, Adam slots, beta powers, a global step created after the Saver) are imported through the CLI;
@@ -35,7 +35,8 @@ from model.network import MonoResMatch, build_model
 from model.refinement import DisparityRefinement
 from model.tf_import import importer as tf_import
 from model.tf_import.names import read_variable_table
-from tests.conftest import REFERENCE, REPO
+from tests.conftest import GOLDEN as GOLDEN_DIR
+from tests.conftest import REPO
 from tests.model.test_golden import HEADS, recipe_weights
 
 needs_tf = pytest.mark.skipif(
@@ -43,15 +44,15 @@ needs_tf = pytest.mark.skipif(
     reason="tensorflow is not installed (pip install 'monoresmatch[tf-import]')",
 )
 
-TABLE_MD = REFERENCE / "tf_checkpoint_variables.md"
-GOLDEN = REFERENCE / "golden" / "case_a_128x256.npz"
+TABLE_MD = GOLDEN_DIR / "tf_checkpoint_variables.md"
+GOLDEN = GOLDEN_DIR / "case_a_128x256.npz"
 STEP = 300000
 STAGES = {"Stem_Block": "stem", "Disparity_Estimation": "initial", "Disparity_Refinement": "refinement"}
 MISSING = "monoResMatch/Disparity_Estimation/iconv5/weights_transpose"  # updisp6, in iconv5's scope
 EXTRA = "monoResMatch/Disparity_Refinement/r_res3/weights"
 MISSHAPED = "monoResMatch/Stem_Block/conv2/weights"  # 4x4 as the paper's text says, instead of the code's 5x5
 LAYER_TOL = 1e-5
-DISP_TOL = 2e-4  # thresholds of ../shared/reference/golden/README.md
+DISP_TOL = 2e-4  # thresholds of tests/data/golden/README.md
 FEATURE_TOL = 1e-4
 WARPED_TOL = 1e-3
 _ROW = re.compile(
