@@ -7,7 +7,7 @@ Two layouts are supported:
   `generate_depth_map` (MD `utils/evaluation_utils.py`), replicated with its quirks so that the numbers match
   the published ones (spec §5).
 - **KITTI object** (`training/{image_2,velodyne,calib}`): one calib file per frame with `P0..P3`, `R0_rect`,
-  `Tr_velo_to_cam`. The ground truth is the plain projection described in `../shared/data/README.md`.
+  `Tr_velo_to_cam`. The ground truth is the plain projection described in `tests/data/README.md`.
 
 Units: depth in metres, focal length and disparity in pixels, baseline in metres.
 """
@@ -189,7 +189,7 @@ def object_depth_map(
 ) -> np.ndarray:
     """Sparse GT depth (H, W) float32 in metres for the KITTI object layout; 0 = no measurement.
 
-    The projection of `../shared/data/README.md`: (u·w, v·w, w) = P2 · R0_rect · Tr_velo_to_cam · (x,y,z,1);
+    The projection of `tests/data/README.md`: (u·w, v·w, w) = P2 · R0_rect · Tr_velo_to_cam · (x,y,z,1);
     keep w > `min_w` and the rounded (u, v) inside the image; depth = w (camera z); the nearest point wins
     where several fall on one pixel. `points` is a Velodyne scan (N, 4).
     """

@@ -2,7 +2,7 @@
 
 The reference (`main.py`) saves TF1 checkpoints `model-<step>`: a `.index` + `.data-*` pair (the `.meta`
 graph is not needed) and a text file `checkpoint` naming the latest one. A training checkpoint holds 332
-entries (../shared/reference/tf_checkpoint_variables.md): the 110 model variables, an Adam slot pair
+entries (tests/data/golden/tf_checkpoint_variables.md): the 110 model variables, an Adam slot pair
 `<var>/Adam`, `<var>/Adam_1` per variable, and `beta1_power`, `beta2_power`; no global step.
 
 The import maps each model variable onto the parameter that `model.tf_import.names.tf_variable_name` names (weights

@@ -1,6 +1,6 @@
 """Names of the reference TF1 checkpoint variables for each parameter of our network (torch-free).
 
-Rules (../shared/reference/tf_checkpoint_variables.md): `monoResMatch/<Stage>/<layer>/<var>` with stages
+Rules (tests/data/golden/tf_checkpoint_variables.md): `monoResMatch/<Stage>/<layer>/<var>` with stages
 Stem_Block / Disparity_Estimation / Disparity_Refinement; convs have `weights` [kh,kw,cin,cout] and `biases`,
 deconvs `weights_transpose` [kh,kw,cout,cin] and `biases_transpose`; the heads' scopes are `dispK_lossK`;
 `updispK` lives in the scope of `iconv(K-1)` and `upres2`/`upres1` in `r_iconv1`/`r_iconv0`.
