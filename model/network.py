@@ -14,10 +14,9 @@ from torch import Tensor, nn
 
 from model.initial import InitialDisparityEstimator
 from model.refinement import DisparityRefinement
+from model.sizes import SIZE_MULTIPLE
 from model.stem import FeatureExtractor
 
-#: Six stride-2 levels (conv1 .. conv6 reach H/64) and skip concatenations: H and W must be multiples of 64.
-SIZE_MULTIPLE = 64
 #: Exact parameter count of the reference network (spec §2).
 REFERENCE_PARAMETER_COUNT = 42_585_857
 
