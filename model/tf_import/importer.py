@@ -10,7 +10,7 @@ The import maps each model variable onto the parameter that `model.tf_import.nam
 `global_step`/`Variable`, should a re-saved checkpoint hold one), and refuses a checkpoint with a missing, an
 extra, a mis-shaped or a non-float32 variable, listing them. It is exact, not approximate: `ConvReLU` and
 `DeconvReLU` reproduce TF 'SAME' padding and the warps reproduce the reference sampler, so the imported
-network gives the TF network's outputs (tests/model/test_tf_import.py).
+network gives the TF network's outputs (tests/model/tf_import/test_importer.py).
 
 TensorFlow (`tensorflow-cpu`, the `tf-import` extra) is imported only when a checkpoint is read.
 """

@@ -93,7 +93,8 @@ def test_load_velodyne_points_rejects_truncated_file(tmp_path: Path) -> None:
     np.arange(7, dtype=np.float32).tofile(bad)
     with pytest.raises(ValueError, match="multiple of 4"):
         kitti.load_velodyne_points(bad)
-    assert kitti.load_velodyne_points(OBJECT / "velodyne" / "000000.bin").shape == (115384, 4)
+    # the sample scan is cropped to the camera's view (tests/data/README.md): 21208 of its 115384 points
+    assert kitti.load_velodyne_points(OBJECT / "velodyne" / "000000.bin").shape == (21208, 4)
 
 
 # --------------------------------------------------------------------------- raw layout (generate_depth_map)
