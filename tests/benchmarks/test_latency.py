@@ -1,6 +1,7 @@
 """`mrm-bench` (export/bench.py): structure of its table and JSON, and that every derived figure comes from the
-measured numbers. A stand-in graph with the export's contract (uint8 (N, H, W, 3) -> float32 (N, H, W), `mrm.*`
-metadata for a 64x128 net) keeps this fast; the real graph's accuracy is tests/export/test_reduced_precision.py.
+measured numbers. A stand-in graph with the export's contract (tests/tiny_onnx.py without its row ramp:
+disparity = 0.1 * mean over RGB + 1, or + 1.5 with flip, so the two variants differ; `mrm.*` metadata for a
+64x128 net) keeps this fast; the real graph's accuracy is tests/export/test_reduced_precision.py.
 """
 
 from __future__ import annotations
@@ -10,60 +11,23 @@ import math
 from pathlib import Path
 
 import numpy as np
-import onnx
 import pytest
-from onnx import TensorProto, helper, numpy_helper
 
 from benchmarks import latency as bench
 from tests.conftest import KITTI_LEFT
+from tests.tiny_onnx import write_tiny_model
 
 NET_SIZE = (64, 128)
 #: torch.utils.flop_counter of the paper's convolutions and deconvolutions at 384x1280 (they scale with the area).
 GFLOP_384x1280 = 242.98712832
 
 
-def write_standin(path: Path, flip: bool) -> Path:
-    """disparity = 0.1 * mean over RGB + 1 (+ 0.5 with flip, so the two variants differ), with the metadata
-    `mrm-serve` requires."""
-    image = helper.make_tensor_value_info("image", TensorProto.UINT8, ["N", "H", "W", 3])
-    disparity = helper.make_tensor_value_info("disparity", TensorProto.FLOAT, ["N", "H", "W"])
-    inits = [
-        numpy_helper.from_array(np.array([3], np.int64), "axes"),
-        numpy_helper.from_array(np.array(0.1, np.float32), "scale"),
-        numpy_helper.from_array(np.array(1.5 if flip else 1.0, np.float32), "offset"),
-    ]
-    nodes = [
-        helper.make_node("Cast", ["image"], ["x"], to=TensorProto.FLOAT),
-        helper.make_node("ReduceMean", ["x", "axes"], ["m"], keepdims=0),
-        helper.make_node("Mul", ["m", "scale"], ["s"]),
-        helper.make_node("Add", ["s", "offset"], ["disparity"]),
-    ]
-    graph = helper.make_graph(nodes, "standin", [image], [disparity], inits)
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)], ir_version=9)
-    metadata = {
-        "mrm.version": "0.0-test",
-        "mrm.trained": "false",
-        "mrm.checkpoint_sha256": "",
-        "mrm.net_height": str(NET_SIZE[0]),
-        "mrm.net_width": str(NET_SIZE[1]),
-        "mrm.flip": "true" if flip else "false",
-        "mrm.train_baseline_m": "0.54",
-        "mrm.train_focal_ratio": "0.58",
-        "mrm.opset": "18",
-    }
-    for key, value in metadata.items():
-        model.metadata_props.add(key=key, value=value)
-    onnx.checker.check_model(model)
-    onnx.save(model, str(path))
-    return path
-
-
 @pytest.fixture(scope="module")
 def models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     folder = tmp_path_factory.mktemp("bench")
     return {
-        "flip": write_standin(folder / "flip.onnx", flip=True),
-        "noflip": write_standin(folder / "noflip.onnx", flip=False),
+        "flip": write_tiny_model(folder / "flip.onnx", NET_SIZE, flip=True, row_step=0.0),
+        "noflip": write_tiny_model(folder / "noflip.onnx", NET_SIZE, flip=False, row_step=0.0),
     }
 
 
@@ -170,8 +134,9 @@ def test_table_lists_the_floor_and_one_line_per_figure(models: dict[str, Path], 
 
 
 def test_http_path_runs_a_real_server(models: dict[str, Path]) -> None:
-    if bench.console_script("mrm-serve") is None:
-        pytest.skip("mrm-serve is not installed (pip install -e '.[serve]')")
+    assert bench.console_script("mrm-serve") is not None, (
+        "mrm-serve is not installed (pip install -e '.[serve]')"
+    )
     result = bench.run_http(
         models["flip"],
         True,

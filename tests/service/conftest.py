@@ -1,15 +1,19 @@
-"""Fixtures for the service tests: a real exported model, real images and their variants, real servers."""
+"""Fixtures for the service tests: a tiny ONNX model with the export's contract, real images and their variants,
+real servers. Nothing here needs torch, `model` or `export`: these tests run with only the `serve` and `dev`
+extras installed (the Docker image's environment; scripts/test.sh checks it). The real export is served in
+tests/export/test_served_export.py."""
 
 from __future__ import annotations
 
 import io
 import os
-import shutil
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import time
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,8 +25,9 @@ import pytest
 from PIL import Image
 
 from tests.conftest import DATA, KITTI_LEFT, REPO
+from tests.tiny_onnx import write_tiny_model
 
-NET_SIZE = (128, 256)  # small network input: the export and every test run stay fast
+NET_SIZE = (128, 256)  # the network input the model's metadata declares (the warm-up runs at it)
 KITTI_OBJECT_IMAGES = DATA / "kitti_object_lidar_sample" / "training" / "image_2"
 #: The odd-but-valid image variants written by `variants` (beyond the plain KITTI PNG and the object frames).
 ODD_VALID_IMAGES = (
@@ -41,26 +46,12 @@ ODD_VALID_IMAGES = (
     "small_64x20.png",
 )
 SERVE = Path(sys.executable).with_name("mrm-serve")
-EXPORT = Path(sys.executable).with_name("mrm-export")
 
 
 @pytest.fixture(scope="session")
 def model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A real monoResMatch export by `mrm-export` (random weights, 128x256 network input, flip averaging on).
-
-    The exporter verifies onnxruntime against PyTorch itself; one KITTI frame keeps that step short here.
-    """
-    folder = tmp_path_factory.mktemp("model")
-    (folder / "verify").mkdir()
-    shutil.copy(KITTI_LEFT, folder / "verify" / KITTI_LEFT.name)
-    path = folder / "monoresmatch.onnx"
-    net_size = f"{NET_SIZE[0]}x{NET_SIZE[1]}"
-    command = [str(EXPORT), "--random-init", "--net-size", net_size, "--output", str(path)]
-    done = subprocess.run(
-        [*command, "--verify-images", str(folder / "verify")], capture_output=True, text=True, timeout=900
-    )
-    assert done.returncode == 0 and path.is_file(), f"mrm-export failed:\n{done.stderr[-3000:]}"
-    return path
+    """tests/tiny_onnx.py's graph (untrained metadata, 128x256 network input, flip on) as an ONNX file."""
+    return write_tiny_model(tmp_path_factory.mktemp("model") / "monoresmatch.onnx", NET_SIZE, flip=True)
 
 
 @pytest.fixture(scope="session")
@@ -114,9 +105,28 @@ def _png_with_exif_orientation(rgb: np.ndarray, orientation: int) -> bytes:
     return buffer.getvalue()
 
 
-def _write_variants(folder: Path) -> dict[str, Variant]:
-    import cv2
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
+
+def _png_chunk(kind: bytes, payload: bytes) -> bytes:
+    return struct.pack(">I", len(payload)) + kind + payload + struct.pack(">I", zlib.crc32(kind + payload))
+
+
+def png_rgb16(rgb16: np.ndarray) -> bytes:
+    """(H, W, 3) uint16 -> a 16-bit colour PNG (Pillow writes none): big-endian samples, filter 0 rows."""
+    height, width, _ = rgb16.shape
+    rows = rgb16.astype(">u2").reshape(height, width * 3).view(np.uint8)
+    raw = np.concatenate([np.zeros((height, 1), np.uint8), rows], axis=1).tobytes()
+    ihdr = struct.pack(">IIBBBBB", width, height, 16, 2, 0, 0, 0)  # 16-bit RGB
+    return (
+        PNG_SIGNATURE
+        + _png_chunk(b"IHDR", ihdr)
+        + _png_chunk(b"IDAT", zlib.compress(raw))
+        + _png_chunk(b"IEND", b"")
+    )
+
+
+def _write_variants(folder: Path) -> dict[str, Variant]:
     rgb = np.asarray(Image.open(KITTI_LEFT).convert("RGB"))
     image = Image.fromarray(rgb)
     variants: dict[str, Variant] = {}
@@ -137,11 +147,9 @@ def _write_variants(folder: Path) -> dict[str, Variant]:
     add("kitti.webp", encoded(image, "WEBP", lossless=True), rgb, "image/webp")
     add("kitti.bmp", encoded(image, "BMP"), rgb, "image/bmp")
     add("kitti.tiff", encoded(image, "TIFF"), rgb, "image/tiff")
-    # 16-bit colour PNG (written by OpenCV, BGR order); a decoder keeps the high byte.
+    # 16-bit colour PNG; a decoder keeps the high byte.
     rgb16 = rgb.astype(np.uint16) * 257 + np.arange(rgb.shape[1], dtype=np.uint16)[None, :, None] % 200
-    ok, png16 = cv2.imencode(".png", rgb16[..., ::-1])
-    assert ok
-    add("kitti_rgb16.png", png16.tobytes(), (rgb16 >> 8).astype(np.uint8), "image/png")
+    add("kitti_rgb16.png", png_rgb16(rgb16), (rgb16 >> 8).astype(np.uint8), "image/png")
     grey16 = (rgb16[..., 1]).astype(np.uint16)
     add(
         "kitti_grey16.png",
@@ -194,16 +202,8 @@ def png_bomb_header(width: int, height: int) -> bytes:
 
     Pillow identifies it from the header alone; decoding it would need width x height x 3 bytes.
     """
-    import struct
-    import zlib
-
-    def chunk(kind: bytes, payload: bytes) -> bytes:
-        return (
-            struct.pack(">I", len(payload)) + kind + payload + struct.pack(">I", zlib.crc32(kind + payload))
-        )
-
     ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)  # 8-bit RGB
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(bytes(1024)))
+    return PNG_SIGNATURE + _png_chunk(b"IHDR", ihdr) + _png_chunk(b"IDAT", zlib.compress(bytes(1024)))
 
 
 def free_port() -> int:

@@ -180,7 +180,8 @@ def test_json_stats_of_an_all_invalid_map() -> None:
 
 
 def test_magma_matches_matplotlib_closely() -> None:
-    matplotlib = pytest.importorskip("matplotlib")
+    import matplotlib  # the `dev` extra's oracle for the fitted table
+
     t = np.linspace(0, 1, 256)
     reference = matplotlib.colormaps["magma"](t)[:, :3] * 255
     assert np.abs(magma(t).astype(float) - reference).max() < 8  # a polynomial fit of the table

@@ -1,8 +1,11 @@
-"""The session module on a real export: contract checks, metadata, providers, threads, predictions."""
+"""The session module on a model with the export's contract (tests/tiny_onnx.py): contract checks, metadata,
+providers, threads, predictions. tests/export/test_served_export.py runs it on a real export."""
 
 from __future__ import annotations
 
 import json
+import platform
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -24,8 +27,26 @@ from service.session import (
     resolve_precision,
 )
 from tests.service.conftest import NET_SIZE, ReferenceDisparities, Variant
+from tests.tiny_onnx import tiny_disparity
 
 HAS_OPENVINO = OPENVINO_EP in ort.get_available_providers()
+#: Where the serve extra installs onnxruntime-openvino (pyproject.toml); plain onnxruntime elsewhere.
+OPENVINO_PLATFORM = sys.platform == "linux" and platform.machine() == "x86_64"
+
+
+def _has_openvino_else_check_its_absence(model_path: Path) -> bool:
+    """True where onnxruntime has the OpenVINO EP, which it must on OPENVINO_PLATFORM. Elsewhere checks what
+    the service does without it (`auto` on the CPU provider, `openvino` a ModelLoadError) and returns False:
+    the OpenVINO tests then have nothing more to check there, and none is skipped."""
+    assert HAS_OPENVINO or not OPENVINO_PLATFORM, (
+        "no OpenVINO EP: install the serve extra (onnxruntime-openvino)"
+    )
+    if HAS_OPENVINO:
+        return True
+    assert load_session(model_path, SessionConfig(provider="auto")).providers == (CPU_EP,)
+    with pytest.raises(ModelLoadError, match="requested but onnxruntime offers only"):
+        load_session(model_path, SessionConfig(provider="openvino"))
+    return False
 
 
 def _rewrite(model_path: Path, out: Path, edit: object) -> Path:
@@ -60,6 +81,18 @@ def test_predict_matches_plain_onnxruntime(
         np.testing.assert_allclose(disp_px, reference[name])
 
 
+def test_the_model_computes_its_known_answer(cpu_session: DepthSession, variants: dict[str, Variant]) -> None:
+    """The fixture's arithmetic (tests/tiny_onnx.py) as numpy computes it: the numbers the other tests compare
+    are those of a known function of the pixels, row ramp included."""
+    for name in ("kitti.png", "small_64x20.png", "kitti_exif6.png"):
+        rgb = np.ascontiguousarray(variants[name].expected_rgb)
+        expected = tiny_disparity(rgb[None], flip=True)[0]
+        np.testing.assert_allclose(cpu_session.predict(rgb), expected, rtol=1e-6)
+    grey = np.full((4, 6, 3), 100, np.uint8)  # 0.1 * 100 + 1.5 (flip) + 0.01 per row
+    ramp = np.float32([11.5, 11.51, 11.52, 11.53])[:, None].repeat(6, axis=1)
+    np.testing.assert_allclose(cpu_session.predict(grey), ramp, rtol=1e-6)
+
+
 def test_predict_rejects_wrong_arrays(cpu_session: DepthSession) -> None:
     with pytest.raises(ValueError, match="uint8"):
         cpu_session.predict(np.zeros((32, 32, 3), np.float32))
@@ -82,13 +115,14 @@ def test_cpu_provider_with_threads_defaulting_to_the_cores(
     assert load_session(model_path, SessionConfig(provider="cpu", threads=1)).threads == 1
 
 
-@pytest.mark.skipif(not HAS_OPENVINO, reason="this onnxruntime build has no OpenVINO execution provider")
 def test_auto_prefers_openvino_and_agrees_with_cpu(
     model_path: Path, variants: dict[str, Variant], reference: ReferenceDisparities
 ) -> None:
-    """Provider choice and the numbers of the OpenVINO path in f32. (This random-init fixture's disparities are
-    ~5e-4 px, on which a bf16 relative error means nothing: bf16 accuracy is tested on the golden-recipe
-    network at 384x1280 in tests/export/test_reduced_precision.py.)"""
+    """Provider choice and the numbers of the OpenVINO path in f32. (bf16 accuracy means something only on the
+    real network: it is tested on the golden-recipe network at 384x1280 in
+    tests/export/test_reduced_precision.py.)"""
+    if not _has_openvino_else_check_its_absence(model_path):
+        return
     auto = load_session(model_path, SessionConfig(provider="auto"), warmup_runs=1)
     assert auto.provider == OPENVINO_EP and auto.precision == resolve_precision("auto")
     exact = load_session(model_path, SessionConfig(provider="auto", precision="f32"))
@@ -121,11 +155,12 @@ def test_cpu_provider_reports_f32(cpu_session: DepthSession) -> None:
     assert cpu_session.precision == "f32"
 
 
-@pytest.mark.skipif(not HAS_OPENVINO, reason="this onnxruntime build has no OpenVINO execution provider")
 def test_openvino_session_serves_any_size_and_batches(
     model_path: Path, reference: ReferenceDisparities, variants: dict[str, Variant]
 ) -> None:
     """Compiled for N = 1 with dynamic H, W: every size gives the CPU answer, a batch runs image by image."""
+    if not _has_openvino_else_check_its_absence(model_path):
+        return
     session = load_session(model_path, SessionConfig(provider="openvino", precision="f32"))
     assert (session.provider, session.precision) == (OPENVINO_EP, "f32")
     names = ("kitti.png", "small_64x20.png")
@@ -143,8 +178,9 @@ def test_openvino_session_serves_any_size_and_batches(
     assert load_session(model_path, SessionConfig(provider="openvino", precision="bf16")).precision == "bf16"
 
 
-@pytest.mark.skipif(not HAS_OPENVINO, reason="this onnxruntime build has no OpenVINO execution provider")
 def test_auto_falls_back_to_cpu_when_openvino_fails(model_path: Path) -> None:
+    if not _has_openvino_else_check_its_absence(model_path):
+        return
     broken = SessionConfig(provider="auto", openvino_options={"precision": "NOT-A-PRECISION"})
     assert load_session(model_path, broken).providers == (CPU_EP,)
     strict = SessionConfig(provider="openvino", openvino_options={"precision": "NOT-A-PRECISION"})
