@@ -13,14 +13,19 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PIP_ROOT_USER_ACTION=ignore
 
-# The `serve` extra only: fastapi, uvicorn, onnxruntime-openvino, ... and the base numpy/Pillow/tqdm.
-# setuptools packages model/ and export/ too, but the service never imports them beyond the torch-free CLI
-# helpers, and torch is not installed.
+# The `serve` extra only (fastapi, uvicorn, onnxruntime-openvino, ... and the base numpy/Pillow/tqdm), from
+# requirements/serve.lock with every hash checked (scripts/lock.sh refreshes it): the same build gives the same
+# packages. This layer is reused while only the code changes.
+COPY requirements/serve.lock /tmp/src/requirements/serve.lock
+RUN python -m pip install --require-hashes --no-deps -r /tmp/src/requirements/serve.lock
+
+# The project itself, with no dependency resolution and the locked setuptools (no build isolation): only the
+# service package, and model/'s torch-free command-line helpers that service/cli.py and service/predict.py
+# import (model/__init__.py imports nothing eagerly). No torch, no export/.
 COPY pyproject.toml README.md /tmp/src/
-COPY model/ /tmp/src/model/
-COPY export/ /tmp/src/export/
+COPY model/__init__.py model/cli_common.py /tmp/src/model/
 COPY service/ /tmp/src/service/
-RUN python -m pip install "/tmp/src[serve]" \
+RUN python -m pip install --no-deps --no-build-isolation /tmp/src \
     && rm -rf /tmp/src \
     && useradd --uid 10001 --user-group --no-create-home --shell /usr/sbin/nologin mrm
 

@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
-# Set up everything (idempotent), lint, type-check and run the whole test suite (slow tests included).
-# Extra arguments go to pytest, e.g. `bash scripts/test.sh -m "not slow"` for the quick subset.
+# Set up everything (idempotent), lint, type-check and run the whole test suite (slow tests included), then the
+# service tests again in .venv-serve, which has only the `serve` and `dev` extras (the Docker image's
+# environment: no torch).
+# Extra arguments go to the main pytest run, e.g. `bash scripts/test.sh -m "not slow"` for the quick subset.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -8,3 +10,16 @@ bash scripts/setup.sh
 .venv/bin/ruff format --check .
 .venv/bin/mypy
 .venv/bin/python -m pytest "$@"
+
+PY=${PYTHON:-python3}
+if [ ! -x .venv-serve/bin/python ]; then
+  "$PY" -m venv .venv-serve
+fi
+stamp=$(sha256sum pyproject.toml | cut -d' ' -f1)
+if [ "$(cat .venv-serve/pyproject.sha256 2>/dev/null)" != "$stamp" ]; then  # reinstall when the extras change
+  .venv-serve/bin/python -m pip install -q --upgrade pip
+  .venv-serve/bin/python -m pip install -q -e ".[serve,dev]"
+  echo "$stamp" >.venv-serve/pyproject.sha256
+fi
+.venv-serve/bin/python -c 'import importlib.util, sys; sys.exit("torch is in .venv-serve" if importlib.util.find_spec("torch") else 0)'
+.venv-serve/bin/python -m pytest tests/service -m "not slow"

@@ -1,0 +1,103 @@
+"""The service on a real export: `mrm-export` writes the network (He-init weights marked trained, 64x128, flip
+on), and the service's DepthSession and its /v1/depth route give what a plain onnxruntime session gives on it.
+
+tests/service runs on a tiny stand-in graph with the same contract (tests/tiny_onnx.py), without torch; this is
+the one check that the contract it assumes is the one the exporter writes.
+"""
+
+from __future__ import annotations
+
+import io
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+from fastapi.testclient import TestClient
+from PIL import Image
+
+from service.app import create_app
+from service.session import CPU_EP, OPENVINO_EP, SessionConfig, load_session
+from service.settings import Settings
+from tests.conftest import KITTI_LEFT
+from tests.export.test_onnx_export import write_he_checkpoint
+
+NET_SIZE = (64, 128)
+EXPORT = Path(sys.executable).with_name("mrm-export")
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """`mrm-export --checkpoint he.pt --net-size 64x128`, verified by the exporter on one KITTI frame."""
+    folder = tmp_path_factory.mktemp("served")
+    (folder / "verify").mkdir()
+    shutil.copy(KITTI_LEFT, folder / "verify" / KITTI_LEFT.name)
+    checkpoint = write_he_checkpoint(folder / "he.pt", trained=True)
+    path = folder / "monoresmatch.onnx"
+    command = [str(EXPORT), "--checkpoint", str(checkpoint), "--net-size", "64x128", "--output", str(path)]
+    done = subprocess.run(
+        [*command, "--verify-images", str(folder / "verify")], capture_output=True, text=True, timeout=900
+    )
+    assert done.returncode == 0 and path.is_file(), f"mrm-export failed:\n{done.stderr[-3000:]}"
+    return path
+
+
+@pytest.fixture(scope="module")
+def kitti_rgb() -> np.ndarray:
+    return np.asarray(Image.open(KITTI_LEFT).convert("RGB"))
+
+
+@pytest.fixture(scope="module")
+def reference(exported: Path, kitti_rgb: np.ndarray) -> np.ndarray:
+    """(375, 1242) float32 disparity of the KITTI frame from a plain onnxruntime CPU session."""
+    session = ort.InferenceSession(str(exported), providers=[CPU_EP])
+    (disp,) = session.run(["disparity"], {"image": np.ascontiguousarray(kitti_rgb)[None]})
+    return np.asarray(disp[0], dtype=np.float32)
+
+
+def test_depth_session_reads_the_export_and_matches_plain_onnxruntime(
+    exported: Path, kitti_rgb: np.ndarray, reference: np.ndarray
+) -> None:
+    session = load_session(exported, SessionConfig(provider="cpu"), warmup_runs=1)
+    info = session.info
+    assert (info.net_height, info.net_width) == NET_SIZE and info.flip and info.trained
+    assert info.warning is None and len(info.checkpoint_sha256) == 64
+    disp_px = session.predict(kitti_rgb)
+    assert disp_px.shape == (375, 1242) and disp_px.dtype == np.float32
+    np.testing.assert_allclose(disp_px, reference)
+    assert float(np.median(reference)) > 1.0  # He-init weights: disparities of several px, not ~0
+    openvino = load_session(exported, SessionConfig(provider="openvino", precision="f32"))
+    assert openvino.provider == OPENVINO_EP
+    np.testing.assert_allclose(
+        openvino.predict(kitti_rgb), reference, rtol=0, atol=1e-4 * float(np.abs(reference).max())
+    )
+
+
+@pytest.fixture(scope="module")
+def client(exported: Path) -> Iterator[TestClient]:
+    with TestClient(create_app(Settings(model_path=exported, provider="cpu"))) as test_client:
+        deadline = time.monotonic() + 120
+        while test_client.get("/readyz").status_code != 200 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        yield test_client
+
+
+def test_depth_route_serves_the_export(client: TestClient, reference: np.ndarray) -> None:
+    info = client.get("/v1/model").json()
+    assert info["trained"] is True and info["warning"] is None and info["provider"] == CPU_EP
+    headers = {"content-type": "image/png"}
+    response = client.post("/v1/depth?format=npy", content=KITTI_LEFT.read_bytes(), headers=headers)
+    assert response.status_code == 200, response.text
+    assert response.headers["x-mrm-model-id"] == info["model_id"]
+    np.testing.assert_allclose(np.load(io.BytesIO(response.content)), reference, rtol=1e-5, atol=1e-6)
+    png = client.post("/v1/depth", content=KITTI_LEFT.read_bytes(), headers=headers)
+    assert png.status_code == 200 and png.headers["x-mrm-png-scale"] == "256"
+    decoded = np.asarray(Image.open(io.BytesIO(png.content))).astype(np.float64) / 256
+    np.testing.assert_allclose(
+        decoded, np.rint(np.clip(reference, 0, 255.99) * 256) / 256, atol=1 / 256 + 1e-9
+    )
