@@ -51,12 +51,9 @@ from typing import Any
 import numpy as np
 
 from model.cli_common import CliError, OneLineArgumentParser
+from service.contract import CPU_EP, INPUT_NAME, OPENVINO_EP, OUTPUT_NAME, ContractError, parse_metadata
 
 PROG = "mrm-bench"
-INPUT_NAME = "image"
-OUTPUT_NAME = "disparity"
-CPU_EP = "CPUExecutionProvider"
-OPENVINO_EP = "OpenVINOExecutionProvider"
 DATA_DIR = Path(__file__).resolve().parents[1] / "tests" / "data"
 DEFAULT_IMAGE = DATA_DIR / "kitti2015_stereo_sample" / "training" / "image_2" / "000046_10.png"
 
@@ -298,18 +295,17 @@ def make_session(model: Path, provider: str, precision_hint: str | None, threads
 
 
 def model_net_size(model: Path) -> tuple[tuple[int, int], bool]:
-    """((net_h, net_w), flip) from the model's `mrm.*` metadata."""
+    """((net_h, net_w), flip) from the model's `mrm.*` metadata (`service.contract.parse_metadata`)."""
     import onnxruntime as ort
 
     options = ort.SessionOptions()
     options.log_severity_level = 3
     meta = ort.InferenceSession(str(model), options, providers=[CPU_EP]).get_modelmeta().custom_metadata_map
     try:
-        size = (int(meta["mrm.net_height"]), int(meta["mrm.net_width"]))
-        flip = meta["mrm.flip"].lower() == "true"
-    except (KeyError, ValueError) as exc:
-        raise CliError(f"{model}: no valid mrm.net_height/net_width/flip metadata ({exc})") from None
-    return size, flip
+        info = parse_metadata(meta)
+    except ContractError as exc:
+        raise CliError(f"{model}: {exc}") from None
+    return (info.net_height, info.net_width), info.flip
 
 
 def run_engine(

@@ -16,8 +16,8 @@ from pathlib import Path
 import uvicorn
 from pydantic import ValidationError
 
-from model.cli_common import OneLineArgumentParser, fail, setup_logging
 from service.app import create_app
+from service.cli_common import OneLineArgumentParser, fail, setup_logging
 from service.settings import Settings
 
 PROG = "mrm-serve"

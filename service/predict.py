@@ -19,7 +19,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from model.cli_common import OneLineArgumentParser, fail, setup_logging
+from service.cli_common import OneLineArgumentParser, fail, setup_logging
 from service.codec import OutputFormat, decode_image, encode_map
 from service.errors import ImageError, ModelLoadError
 from service.quantity import Quantity, default_focal_px, to_quantity

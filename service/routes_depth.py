@@ -10,10 +10,10 @@ from fastapi import APIRouter, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
 
 from service.codec import PNG_SCALE, EncodedMap, OutputFormat, decode_image, encode_map
+from service.contract import ModelInfo
 from service.deps import LimiterDep, MetricsDep, SessionDep, SettingsDep
 from service.quantity import Quantity, default_focal_px, to_quantity
 from service.routes_ops import DetailResponse
-from service.session import ModelInfo
 from service.upload import IMAGE_FIELD, read_image_bytes
 
 router = APIRouter(tags=["depth"])

@@ -1,12 +1,10 @@
 """The one onnxruntime session of the service: provider choice, threads, model contract, warm-up.
 
-Model contract (written by `export.onnx_export`): input `image` uint8 (N, H, W, 3) RGB with dynamic N/H/W,
-output `disparity` float32 (N, H, W) in pixels of the input image; every pre/post-processing step is in the
-graph. `metadata_props` carry the `mrm.*` keys parsed into `ModelInfo`.
+The model must follow `service.contract` (checked on load: `check_io`, `parse_metadata` into `ModelInfo`).
 
 The OpenVINO EP compiles the graph with N fixed to 1 (`reshape_input`; H and W stay dynamic): with a dynamic
-batch OpenVINO picks shape-agnostic kernels and ran the 1242x375 frame ~1.6x slower. The service infers one
-image per call anyway; `predict_batch` runs a batch image by image there.
+batch OpenVINO picks shape-agnostic kernels, which are markedly slower. The service infers one image per call
+anyway; `predict_batch` runs a batch image by image there.
 """
 
 from __future__ import annotations
@@ -18,65 +16,31 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import MappingProxyType
-from typing import Any
 
 import numpy as np
 import onnxruntime as ort
 
+from service.contract import (
+    CPU_EP,
+    INPUT_NAME,
+    OPENVINO_EP,
+    OUTPUT_NAME,
+    ContractError,
+    ModelInfo,
+    check_io,
+    parse_metadata,
+    tensor_specs,
+)
 from service.errors import ModelLoadError
 from service.settings import Precision, Provider
 
 log = logging.getLogger(__name__)
 
-INPUT_NAME = "image"
-OUTPUT_NAME = "disparity"
-CPU_EP = "CPUExecutionProvider"
-OPENVINO_EP = "OpenVINOExecutionProvider"
 _PROVIDER_NAMES = {"cpu": CPU_EP, "openvino": OPENVINO_EP}
 #: Largest image side the OpenVINO EP compiles for (JPEG's limit; the service's max_pixels caps the area).
 MAX_SIDE = 65535
 #: CPU flags (/proc/cpuinfo) with which OpenVINO runs bf16 natively.
 BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
-UNTRAINED_WARNING = "untrained model (mrm.trained=false): random weights, the depth it returns is meaningless"
-REQUIRED_METADATA = (
-    "mrm.version",
-    "mrm.trained",
-    "mrm.checkpoint_sha256",
-    "mrm.net_height",
-    "mrm.net_width",
-    "mrm.flip",
-    "mrm.train_baseline_m",
-    "mrm.train_focal_ratio",
-    "mrm.opset",
-)
-
-
-@dataclass(frozen=True)
-class ModelInfo:
-    """What the ONNX file says about itself (its `mrm.*` metadata)."""
-
-    version: str
-    trained: bool
-    checkpoint_sha256: str
-    net_height: int
-    net_width: int
-    flip: bool
-    train_baseline_m: float
-    train_focal_ratio: float
-    opset: int
-    metadata: Mapping[str, str] = field(default_factory=dict)
-
-    @property
-    def warning(self) -> str | None:
-        """What clients are told about an untrained model (None for a trained one)."""
-        return None if self.trained else UNTRAINED_WARNING
-
-    @property
-    def model_id(self) -> str:
-        """`monoresmatch-<version>-<first 12 hex digits of the checkpoint sha256, or 'untrained'>`."""
-        digest = self.checkpoint_sha256[:12] if self.checkpoint_sha256 else "untrained"
-        return f"monoresmatch-{self.version}-{digest}"
 
 
 @dataclass(frozen=True)
@@ -119,8 +83,8 @@ def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> frozenset[str]:
 
 
 def resolve_precision(precision: Precision, flags: frozenset[str] | None = None) -> str:
-    """`auto` -> "bf16" where the CPU has one of BF16_CPU_FLAGS (AMX: ~6.7x the fp32 GEMM rate here), else
-    "f32"; explicit values are returned as they are."""
+    """`auto` -> "bf16" where the CPU has one of BF16_CPU_FLAGS (where it is several times the fp32
+    GEMM rate), else "f32"; explicit values are returned as they are."""
     if precision != "auto":
         return precision
     flags = cpu_flags() if flags is None else flags
@@ -144,59 +108,13 @@ def openvino_provider_options(
     return options
 
 
-def _parse_bool(key: str, value: str) -> bool:
-    if value.lower() not in ("true", "false"):
-        raise ModelLoadError(f"metadata {key}={value!r} is not 'true' or 'false'")
-    return value.lower() == "true"
-
-
-def _parse_number(key: str, value: str, kind: type[int] | type[float]) -> Any:
+def check_model(session: ort.InferenceSession) -> ModelInfo:
+    """The contract's I/O check and metadata of an open session; ModelLoadError (one line) if it is broken."""
     try:
-        number = kind(value)
-    except ValueError as exc:
-        expected = "an integer" if kind is int else "a number"
-        raise ModelLoadError(f"metadata {key}={value!r} is not {expected}") from exc
-    if number <= 0:
-        raise ModelLoadError(f"metadata {key}={value!r} must be positive")
-    return number
-
-
-def parse_metadata(props: Mapping[str, str]) -> ModelInfo:
-    """`mrm.*` metadata_props -> ModelInfo; ModelLoadError naming every missing key or the first bad value."""
-    missing = [key for key in REQUIRED_METADATA if key not in props]
-    if missing:
-        raise ModelLoadError(f"model metadata lacks {', '.join(missing)} (not a monoResMatch export?)")
-    return ModelInfo(
-        version=props["mrm.version"],
-        trained=_parse_bool("mrm.trained", props["mrm.trained"]),
-        checkpoint_sha256=props["mrm.checkpoint_sha256"],
-        net_height=_parse_number("mrm.net_height", props["mrm.net_height"], int),
-        net_width=_parse_number("mrm.net_width", props["mrm.net_width"], int),
-        flip=_parse_bool("mrm.flip", props["mrm.flip"]),
-        train_baseline_m=_parse_number("mrm.train_baseline_m", props["mrm.train_baseline_m"], float),
-        train_focal_ratio=_parse_number("mrm.train_focal_ratio", props["mrm.train_focal_ratio"], float),
-        opset=_parse_number("mrm.opset", props["mrm.opset"], int),
-        metadata=MappingProxyType(dict(props)),
-    )
-
-
-def _check_io(session: ort.InferenceSession) -> None:
-    """ModelLoadError unless the graph has the contract's one uint8 rank-4 input and float rank-3 output."""
-    inputs = {node.name: node for node in session.get_inputs()}
-    outputs = {node.name: node for node in session.get_outputs()}
-    image, disparity = inputs.get(INPUT_NAME), outputs.get(OUTPUT_NAME)
-    if image is None or len(inputs) != 1:
-        raise ModelLoadError(f"model inputs are {sorted(inputs)}; expected exactly [{INPUT_NAME!r}]")
-    if disparity is None:
-        raise ModelLoadError(f"model outputs are {sorted(outputs)}; expected {OUTPUT_NAME!r}")
-    if image.type != "tensor(uint8)" or len(image.shape) != 4 or image.shape[3] != 3:
-        raise ModelLoadError(
-            f"input {INPUT_NAME!r} is {image.type} {image.shape}; expected uint8 (N, H, W, 3)"
-        )
-    if disparity.type != "tensor(float)" or len(disparity.shape) != 3:
-        raise ModelLoadError(
-            f"output {OUTPUT_NAME!r} is {disparity.type} {disparity.shape}; expected float32 (N, H, W)"
-        )
+        check_io(tensor_specs(session.get_inputs()), tensor_specs(session.get_outputs()))
+        return parse_metadata(session.get_modelmeta().custom_metadata_map)
+    except ContractError as exc:
+        raise ModelLoadError(str(exc)) from exc
 
 
 class DepthSession:
@@ -270,7 +188,7 @@ def _create(
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     # Every request may have its own image size: onnxruntime's memory pattern caches one arena plan per input
-    # shape seen twice, so resident memory grew ~1 GB per repeated size at 384x1280; without it, it stays flat.
+    # shape seen twice, so resident memory grew with every repeated size; without it, it stays flat.
     options.enable_mem_pattern = False
     for key, value in config.session_config.items():
         options.add_session_config_entry(key, value)
@@ -294,8 +212,7 @@ def _open(
 ) -> DepthSession:
     start = time.perf_counter()
     session = _create(path, provider, threads, precision, config)
-    _check_io(session)
-    info = parse_metadata(session.get_modelmeta().custom_metadata_map)
+    info = check_model(session)
     depth_session = DepthSession(session, info, path, threads, precision)
     warm_s = depth_session.warm_up(warmup_runs)
     log.info(

@@ -1,4 +1,5 @@
-"""The service never imports torch: checked in a fresh interpreter, over every module of the package."""
+"""The service imports neither torch nor TensorFlow nor the project's torch side (`model`, `export`): checked in a
+fresh interpreter, over every module of the package."""
 
 from __future__ import annotations
 
@@ -7,22 +8,23 @@ import sys
 
 from tests.conftest import REPO
 
-PROBE = """
+FORBIDDEN = ("model", "export", "torch", "torchvision", "tensorflow", "onnx")
+PROBE = f"""
 import importlib, pkgutil, sys
-import service, service.app, service.cli, service.predict, service.healthcheck
-app = service.app.create_app()
+import service, service.app
+service.app.create_app()
 for module in pkgutil.iter_modules(service.__path__):
-    importlib.import_module(f"service.{module.name}")
-heavy = sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "torchvision", "onnx", "export"))
+    importlib.import_module(f"service.{{module.name}}")
+heavy = sorted(m for m in sys.modules if m.split(".")[0] in {FORBIDDEN!r})
 print(len([name for name in sys.modules if name.startswith("service.")]), heavy)
 """
 
 
-def test_importing_the_service_never_imports_torch() -> None:
+def test_importing_every_service_module_pulls_in_no_model_export_torch_or_tensorflow() -> None:
     done = subprocess.run(
         [sys.executable, "-c", PROBE], capture_output=True, text=True, cwd=REPO, timeout=120
     )
     assert done.returncode == 0, done.stderr
     count, heavy = done.stdout.strip().split(" ", 1)
-    assert int(count) >= 15  # every service module was imported
-    assert heavy == "[]"  # neither torch, nor the onnx package, nor the torch-based exporter
+    assert int(count) >= 17  # every service module was imported
+    assert heavy == "[]"  # nothing of the forbidden packages (the onnx package included)

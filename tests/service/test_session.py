@@ -10,17 +10,15 @@ import onnx
 import onnxruntime as ort
 import pytest
 
+from service.contract import CPU_EP, OPENVINO_EP
 from service.errors import ModelLoadError
 from service.session import (
-    CPU_EP,
-    OPENVINO_EP,
     DepthSession,
     SessionConfig,
     available_cores,
     cpu_flags,
     load_session,
     openvino_provider_options,
-    parse_metadata,
     resolve_precision,
 )
 from tests.service.conftest import NET_SIZE, ReferenceDisparities, Variant
@@ -184,28 +182,3 @@ def test_wrong_input_name_is_rejected(model_path: Path, tmp_path: Path) -> None:
     path = _rewrite(model_path, tmp_path / "renamed.onnx", rename)
     with pytest.raises(ModelLoadError, match=r"inputs are \['pixels'\]"):
         load_session(path, SessionConfig(provider="cpu"))
-
-
-@pytest.mark.parametrize(
-    ("props", "message"),
-    [
-        ({"mrm.trained": "yes"}, "not 'true' or 'false'"),
-        ({"mrm.net_height": "abc"}, "not an integer"),
-        ({"mrm.train_baseline_m": "-0.5"}, "must be positive"),
-    ],
-)
-def test_bad_metadata_values(props: dict[str, str], message: str) -> None:
-    base = {
-        "mrm.version": "1",
-        "mrm.trained": "true",
-        "mrm.checkpoint_sha256": "ab" * 32,
-        "mrm.net_height": "128",
-        "mrm.net_width": "256",
-        "mrm.flip": "false",
-        "mrm.train_baseline_m": "0.54",
-        "mrm.train_focal_ratio": "0.58",
-        "mrm.opset": "17",
-    }
-    assert parse_metadata(base).model_id == "monoresmatch-1-abababababab"
-    with pytest.raises(ModelLoadError, match=message):
-        parse_metadata({**base, **props})
