@@ -4,9 +4,10 @@
     mrm-export --random-init [--seed 0] --output model.onnx ...      (untrained: smoke tests and demos)
     ... --quantize int8 --calibration-dir DIR                         (int8 QDQ model at --output)
 
-Every export is verified (onnx.checker; onnxruntime vs PyTorch on real images); on a mismatch the figures are
-printed, nothing is written and the exit status is 1. Bad arguments exit 2, other failures 1 (one line each).
-The verification table and the int8 figures go to stdout; progress and warnings to stderr.
+Every export is verified (onnx.checker; the service's contract; onnxruntime vs PyTorch on real images); on a
+mismatch the figures are printed, nothing is written and the exit status is 1. Bad arguments exit 2, other
+failures 1 (one line each). The verification table and the int8 figures go to stdout; progress and warnings to
+stderr.
 """
 
 from __future__ import annotations
@@ -18,19 +19,22 @@ import tempfile
 from pathlib import Path
 
 from model.cli_common import CliError, OneLineArgumentParser, setup_logging
+from model.sizes import DEFAULT_NET_SIZE, SIZE_MULTIPLE
 
 PROG = "mrm-export"
 log = logging.getLogger(PROG)
 
 
 def net_size(text: str) -> tuple[int, int]:
-    """'384x1280' -> (384, 1280); both positive multiples of 64."""
+    """'384x1280' -> (384, 1280); both positive multiples of SIZE_MULTIPLE."""
     parts = text.lower().split("x")
     if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
         raise argparse.ArgumentTypeError(f"net size must be HxW, e.g. 384x1280 (got {text!r})")
     height, width = int(parts[0]), int(parts[1])
-    if height <= 0 or width <= 0 or height % 64 or width % 64:
-        raise argparse.ArgumentTypeError(f"net size must be positive multiples of 64 (got {height}x{width})")
+    if height <= 0 or width <= 0 or height % SIZE_MULTIPLE or width % SIZE_MULTIPLE:
+        raise argparse.ArgumentTypeError(
+            f"net size must be positive multiples of {SIZE_MULTIPLE} (got {height}x{width})"
+        )
     return height, width
 
 
@@ -51,9 +55,9 @@ def build_parser() -> OneLineArgumentParser:
     parser.add_argument(
         "--net-size",
         type=net_size,
-        default=(384, 1280),
+        default=DEFAULT_NET_SIZE,
         metavar="HxW",
-        help="network input size (default 384x1280)",
+        help=f"network input size (default {DEFAULT_NET_SIZE[0]}x{DEFAULT_NET_SIZE[1]})",
     )
     parser.add_argument(
         "--no-flip", action="store_true", help="single pass, no flip post-processing (half the work)"
@@ -65,8 +69,8 @@ def build_parser() -> OneLineArgumentParser:
         "--verify-images",
         type=Path,
         metavar="DIR",
-        help="verify on the images in DIR at their own sizes (default: real KITTI frames from ../shared/data "
-        "at 1242x375, 640x480 and 1920x1080)",
+        help="verify on the images in DIR at their own sizes (default: the KITTI frame shipped with the package, "
+        "at 1242x375 and resized to 640x480 and 1920x1080)",
     )
     parser.add_argument(
         "--quantize", choices=["int8"], help="write a static int8 (QDQ) model instead of fp32"

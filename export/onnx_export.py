@@ -2,40 +2,36 @@
 
 `export_model(output, checkpoint=...)` builds `export.wrapper.DisparityGraph` around the network, exports it with
 the **TorchScript exporter** (`torch.onnx.export(..., dynamo=False)`, pinned), tidies the graph, writes the
-`mrm.*` metadata, runs the ONNX checker and verifies onnxruntime against the PyTorch module on real images at
-three sizes. The file only appears at `output` (atomic rename) once all of that passed.
+`mrm.*` metadata, runs the ONNX checker, checks the file with the service's own contract (`service.contract`:
+`check_io`, `parse_metadata`) and verifies onnxruntime against the PyTorch module on real images at three sizes.
+The file only appears at `output` (atomic rename) once all of that passed.
 
-Graph contract: input `image` uint8 (N, H, W, 3) RGB, output `disparity` float32 (N, H, W) in pixels of the input
-image; N, H and W are dynamic (`DYNAMIC_AXES`, the one place they are declared).
+Graph contract (`service.contract`): input `image` uint8 (N, H, W, 3) RGB, output `disparity` float32 (N, H, W)
+in pixels of the input image; N, H and W are dynamic (`service.contract.DYNAMIC_AXES`).
 
-Why the TorchScript exporter (both were tried on this graph; both give a correct dynamic N/H/W graph that matches
-PyTorch to ~1e-7 relative):
-- it emits the requested opset exactly (17 by default); the dynamo exporter only emits opset >= 18, and its
-  down-conversion to 17 failed in the onnx version converter and silently left the model at 18;
-- its node names are the module paths (`/network/initial/disp0/Conv`), which is how int8 quantization picks what
-  stays float; the dynamo exporter names nodes `node_Conv_1161` and embeds stack traces with local paths;
-- it exports a 128x256 model faster (9 s against 15 s on a busy 2-core machine), which keeps the service's and the
-  tests' small exports quick;
-- after the tidy below, onnxruntime (CPU EP) runs its 384x1280 graph at least as fast as the dynamo exporter's
-  (median 21.8 s against 25.0 s per KITTI frame, interleaved runs on a heavily loaded 2-core machine; 30.2 s
-  without the tidy).
-The TorchScript exporter is deprecated upstream; torch is pinned (2.13.0), and `dynamo=False` is explicit.
+Default verification images: the one real KITTI frame shipped as package data (`export/verify_data`, source and
+licence in its README) at its recorded 1242x375 and resized to 640x480 and 1920x1080, so that an installed
+`mrm-export` verifies in any directory without a data folder.
+
+Why the TorchScript exporter: it emits the requested opset exactly (17 by default; the dynamo exporter only emits
+opset >= 18, and its down-conversion to 17 failed and silently left the model at 18), and its node names are the
+module paths (`/network/initial/disp0/Conv`), which is how int8 quantization picks what stays float. It is
+deprecated upstream; torch is pinned (2.13.0), and `dynamo=False` is explicit.
 
 Graph tidy (`_tidy_graph`): the TorchScript exporter writes `Pad(x, pads, "")` with an explicit empty optional
 input, which stops onnxruntime's PadFusion from folding the TF-'SAME' pads into the following Conv (38
-full-resolution copies, ~7 % of the run time); trailing empty optional inputs are dropped, which ONNX defines as
-the same node. Identity aliases of deduplicated initializers are replaced by copies (quantization needs them).
+full-resolution copies); trailing empty optional inputs are dropped, which ONNX defines as the same node.
+Identity aliases of deduplicated initializers are replaced by copies (quantization needs them).
 """
 
 from __future__ import annotations
 
 import hashlib
 import importlib.metadata
+import importlib.resources
 import logging
 import math
-import os
 import sys
-import tempfile
 import time
 import warnings
 from collections.abc import Mapping, Sequence
@@ -48,19 +44,15 @@ import torch
 from tqdm import tqdm
 
 from export.wrapper import DisparityGraph
-from model.checkpoint import CheckpointError, check_state_dict, model_config_from, read_checkpoint
-from model.network import SIZE_MULTIPLE, MonoResMatch, build_model
+from model.atomic import atomic_path
+from model.checkpoint import CheckpointError, load_checkpoint, read_checkpoint
+from model.network import MonoResMatch, build_model
+from model.sizes import DEFAULT_NET_SIZE, SIZE_MULTIPLE
+from service import contract
+from service.contract import CPU_EP, DYNAMIC_AXES, INPUT_NAME, OPENVINO_EP, OUTPUT_NAME, ModelInfo
 
 log = logging.getLogger(__name__)
 
-INPUT_NAME = "image"
-OUTPUT_NAME = "disparity"
-#: The dynamic axes of the graph, declared here only.
-DYNAMIC_AXES: dict[str, dict[int, str]] = {
-    INPUT_NAME: {0: "N", 1: "H", 2: "W"},
-    OUTPUT_NAME: {0: "N", 1: "H", 2: "W"},
-}
-DEFAULT_NET_SIZE = (384, 1280)
 DEFAULT_OPSET = 17
 MIN_OPSET = 17
 MAX_OPSET = 20  # the TorchScript exporter's highest opset in torch 2.13
@@ -74,10 +66,9 @@ REL_TOL = 1e-4
 KITTI_BASELINE_M = 0.54
 KITTI_FOCAL_RATIO = 721.5377 / 1242.0
 
-DATA_DIR = Path(__file__).resolve().parents[2] / "shared" / "data"
+#: The KITTI frame shipped in `export/verify_data` (package data) for the default verification.
+VERIFY_FRAME = "000046_10.png"
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".tif", ".tiff")
-OPENVINO_EP = "OpenVINOExecutionProvider"
-CPU_EP = "CPUExecutionProvider"
 
 
 class ExportError(RuntimeError):
@@ -178,30 +169,30 @@ def _positive_float(config: Mapping[str, Any], key: str, default: float) -> floa
     return number
 
 
-def load_network(checkpoint: Path | None, seed: int = 0) -> tuple[MonoResMatch, NetworkSource]:
-    """The network in eval mode and where it came from.
+def random_network(seed: int) -> tuple[MonoResMatch, NetworkSource]:
+    """The seeded reference initialisation (untrained) in eval mode; the camera is KITTI's."""
+    torch.manual_seed(seed)
+    source = NetworkSource(
+        trained=False,
+        checkpoint_sha256="",
+        description=f"random-init (seed={seed})",
+        train_baseline_m=KITTI_BASELINE_M,
+        train_focal_ratio=KITTI_FOCAL_RATIO,
+    )
+    return build_model().eval(), source
 
-    `checkpoint=None` gives the seeded reference initialisation (untrained). From a checkpoint: `trained` is its
-    `trained` entry (default true); the camera of the training data is `train_config["baseline_m"]` and
-    `train_config["focal_ratio"]` (focal length / image width) when present, else KITTI (0.54 m, 721.5377/1242).
-    Raises `CheckpointError` (one line) for a missing, unreadable or mismatching checkpoint.
+
+def checkpoint_network(checkpoint: Path) -> tuple[MonoResMatch, NetworkSource]:
+    """The network of `checkpoint` (`model.checkpoint.load_checkpoint`, eval mode) and where it came from.
+
+    `trained` is the checkpoint's `trained` entry (default true); the camera of the training data is
+    `train_config["baseline_m"]` and `train_config["focal_ratio"]` (focal length / image width) when present,
+    else KITTI (0.54 m, 721.5377/1242). Raises `CheckpointError` (one line) for a missing, unreadable or
+    mismatching checkpoint or a bad camera entry.
     """
-    if checkpoint is None:
-        torch.manual_seed(seed)
-        net = build_model().eval()
-        source = NetworkSource(
-            trained=False,
-            checkpoint_sha256="",
-            description=f"random-init (seed={seed})",
-            train_baseline_m=KITTI_BASELINE_M,
-            train_focal_ratio=KITTI_FOCAL_RATIO,
-        )
-        return net, source
     checkpoint = Path(checkpoint)
-    payload = read_checkpoint(checkpoint)
-    net = build_model(model_config_from(payload))
-    check_state_dict(net, payload["model"], str(checkpoint))
-    net.load_state_dict(payload["model"])
+    net = load_checkpoint(checkpoint)
+    payload = read_checkpoint(checkpoint)  # the entries beside the weights, for the metadata
     train_config = payload.get("train_config") or {}
     if not isinstance(train_config, Mapping):
         raise CheckpointError(f"{checkpoint}: train_config is not a mapping")
@@ -212,24 +203,24 @@ def load_network(checkpoint: Path | None, seed: int = 0) -> tuple[MonoResMatch, 
         train_baseline_m=_positive_float(train_config, "baseline_m", KITTI_BASELINE_M),
         train_focal_ratio=_positive_float(train_config, "focal_ratio", KITTI_FOCAL_RATIO),
     )
-    return net.eval(), source
+    return net, source
 
 
 def build_metadata(
     source: NetworkSource, net_size: tuple[int, int], flip: bool, opset: int
 ) -> dict[str, str]:
-    """The `mrm.*` metadata_props (all strings)."""
+    """The `mrm.*` metadata_props (all strings) of `service.contract`."""
     return {
-        "mrm.version": package_version(),
-        "mrm.trained": "true" if source.trained else "false",
-        "mrm.checkpoint_sha256": source.checkpoint_sha256,
-        "mrm.net_height": str(net_size[0]),
-        "mrm.net_width": str(net_size[1]),
-        "mrm.flip": "true" if flip else "false",
-        "mrm.train_baseline_m": repr(source.train_baseline_m),
-        "mrm.train_focal_ratio": repr(source.train_focal_ratio),
-        "mrm.opset": str(opset),
-        "mrm.source": source.description,
+        contract.META_VERSION: package_version(),
+        contract.META_TRAINED: contract.format_bool(source.trained),
+        contract.META_CHECKPOINT_SHA256: source.checkpoint_sha256,
+        contract.META_NET_HEIGHT: str(net_size[0]),
+        contract.META_NET_WIDTH: str(net_size[1]),
+        contract.META_FLIP: contract.format_bool(flip),
+        contract.META_TRAIN_BASELINE_M: repr(source.train_baseline_m),
+        contract.META_TRAIN_FOCAL_RATIO: repr(source.train_focal_ratio),
+        contract.META_OPSET: str(opset),
+        contract.META_SOURCE: source.description,
     }
 
 
@@ -246,7 +237,7 @@ def export_onnx(graph: DisparityGraph, path: Path, opset: int) -> None:
                 str(path),
                 input_names=[INPUT_NAME],
                 output_names=[OUTPUT_NAME],
-                dynamic_axes=DYNAMIC_AXES,
+                dynamic_axes={name: dict(axes) for name, axes in DYNAMIC_AXES.items()},
                 opset_version=opset,
                 do_constant_folding=True,
                 dynamo=False,
@@ -254,7 +245,7 @@ def export_onnx(graph: DisparityGraph, path: Path, opset: int) -> None:
 
 
 def finalize_model(path: Path, metadata: Mapping[str, str]) -> None:
-    """`_tidy_graph`, write `metadata` and a doc string, run the checker and check the interface."""
+    """`_tidy_graph`, write `metadata` and a doc string, run the ONNX checker."""
     import onnx
 
     model = onnx.load(str(path))
@@ -265,7 +256,6 @@ def finalize_model(path: Path, metadata: Mapping[str, str]) -> None:
     model.doc_string = "monoResMatch: image uint8 (N, H, W, 3) RGB -> disparity float32 (N, H, W) in pixels of the input image"
     onnx.save(model, str(path))
     onnx.checker.check_model(str(path), full_check=True)
-    _check_interface(onnx.load(str(path), load_external_data=False))
 
 
 def _tidy_graph(model: Any) -> None:
@@ -289,25 +279,22 @@ def _tidy_graph(model: Any) -> None:
         graph.node.remove(node)
 
 
-def _check_interface(model: Any) -> None:
-    """The graph's input and output are the contract's: names, element types and symbolic N/H/W."""
-    import onnx
+def check_contract(path: Path) -> ModelInfo:
+    """The service's own load checks on the model at `path` (`service.contract.check_io` on its inputs and
+    outputs as onnxruntime sees them, `parse_metadata` on its metadata); `ExportError` (one line) if it fails."""
+    import onnxruntime as ort
 
-    expected = {INPUT_NAME: onnx.TensorProto.UINT8, OUTPUT_NAME: onnx.TensorProto.FLOAT}
-    values = list(model.graph.input) + list(model.graph.output)
-    found = {v.name: v for v in values if v.name in expected}
-    for name, elem_type in expected.items():
-        if name not in found:
-            raise ExportError(f"exported graph has no {name!r} tensor")
-        tensor_type = found[name].type.tensor_type
-        dims = tensor_type.shape.dim
-        if tensor_type.elem_type != elem_type:
-            raise ExportError(
-                f"exported {name!r} has element type {tensor_type.elem_type}, expected {elem_type}"
-            )
-        for axis, symbol in DYNAMIC_AXES[name].items():
-            if dims[axis].dim_param != symbol:
-                raise ExportError(f"exported {name!r} axis {axis} is not dynamic ({dims[axis]})")
+    options = ort.SessionOptions()
+    options.log_severity_level = 3
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    session = ort.InferenceSession(str(path), options, providers=[CPU_EP])
+    try:
+        contract.check_io(
+            contract.tensor_specs(session.get_inputs()), contract.tensor_specs(session.get_outputs())
+        )
+        return contract.parse_metadata(session.get_modelmeta().custom_metadata_map)
+    except contract.ContractError as exc:
+        raise ExportError(f"the model breaks the service's contract: {exc}; nothing written") from exc
 
 
 def read_rgb(path: Path) -> np.ndarray:
@@ -320,23 +307,18 @@ def read_rgb(path: Path) -> np.ndarray:
     return np.ascontiguousarray(bgr[:, :, ::-1])
 
 
-def default_verification_images(data_dir: Path = DATA_DIR) -> list[tuple[str, np.ndarray]]:
-    """Real KITTI frames at the three verification sizes (W x H): 1242x375 as recorded, 640x480 and 1920x1080
-    resized from two other KITTI frames (INTER_AREA / INTER_LINEAR)."""
+def default_verification_images() -> list[tuple[str, np.ndarray]]:
+    """The shipped KITTI frame (`VERIFY_FRAME`) at the three verification sizes (W x H): 1242x375 as recorded,
+    640x480 (INTER_AREA) and 1920x1080 (INTER_LINEAR) resized from it."""
     import cv2
 
-    kitti = data_dir / "kitti2015_stereo_sample" / "training" / "image_2" / "000046_10.png"
-    objects = data_dir / "kitti_object_lidar_sample" / "training" / "image_2"
-    needed = [kitti, objects / "000000.png", objects / "000001.png"]
-    missing = [str(p) for p in needed if not p.is_file()]
-    if missing:
-        raise ExportError(f"verification images not found ({missing[0]}); pass --verify-images DIR")
-    small = cv2.resize(read_rgb(needed[1]), (640, 480), interpolation=cv2.INTER_AREA)
-    large = cv2.resize(read_rgb(needed[2]), (1920, 1080), interpolation=cv2.INTER_LINEAR)
+    resource = importlib.resources.files("export").joinpath("verify_data").joinpath(VERIFY_FRAME)
+    with importlib.resources.as_file(resource) as path:
+        frame = read_rgb(path)
     return [
-        ("kitti 1242x375", read_rgb(kitti)),
-        ("kitti 640x480", small),
-        ("kitti 1920x1080", large),
+        ("kitti 1242x375", frame),
+        ("kitti 640x480", cv2.resize(frame, (640, 480), interpolation=cv2.INTER_AREA)),
+        ("kitti 1920x1080", cv2.resize(frame, (1920, 1080), interpolation=cv2.INTER_LINEAR)),
     ]
 
 
@@ -379,7 +361,7 @@ def verify(
 ) -> tuple[VerificationCase, ...]:
     """Run every image through `graph` and through `path` on each provider; the figures, nothing raised.
 
-    One provider session at a time (at 384x1280 the OpenVINO EP holds ~3.6 GB, the CPU EP ~1.5 GB)."""
+    One provider session at a time: at 384x1280 each holds GBs."""
     references = []
     for name, rgb in tqdm(images, desc="verify: torch", unit="image", file=sys.stderr, disable=None):
         batch = np.ascontiguousarray(rgb[None])
@@ -439,15 +421,25 @@ def check_options(net_size: tuple[int, int], opset: int) -> None:
         raise ExportError(f"opset must be in [{MIN_OPSET}, {MAX_OPSET}] (TorchScript exporter), got {opset}")
 
 
-def temporary_path(output: Path) -> Path:
-    """A fresh temporary file beside `output` (same filesystem, so os.replace is atomic), mode 0666 & ~umask."""
-    output.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{output.name}.", suffix=".tmp.onnx", dir=output.parent)
-    os.close(fd)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it 0600; the model is an ordinary file
-    return Path(tmp)
+def _verification_images(verify_images: Sequence[Path] | None) -> list[tuple[str, np.ndarray]]:
+    if verify_images is None:
+        return default_verification_images()
+    if not verify_images:
+        raise ExportError("no verification images given")
+    return [(Path(p).name, read_rgb(Path(p))) for p in verify_images]
+
+
+def _check_cases(cases: tuple[VerificationCase, ...]) -> None:
+    """VerificationError naming the worst case unless every case passed."""
+    failed = [c for c in cases if not c.passed]
+    if failed:
+        worst = max(failed, key=lambda c: c.max_abs_diff_px)
+        raise VerificationError(
+            f"ONNX output differs from PyTorch on {len(failed)} of {len(cases)} checks "
+            f"(worst: {worst.name} on {worst.provider}, max |diff| {worst.max_abs_diff_px:.3e} px, "
+            f"rel {worst.rel_diff:.2e}; tolerance {ABS_TOL_PX:g} px / {REL_TOL:g}); nothing written",
+            cases,
+        )
 
 
 def export_model(
@@ -464,7 +456,7 @@ def export_model(
 
     `checkpoint=None` exports the seeded random initialisation (`mrm.trained=false`, logged as a warning).
     Verification: onnxruntime (CPU EP, and the OpenVINO EP when it is installed) against the PyTorch module on
-    `verify_images` (each at its own size) or, by default, real KITTI frames at 1242x375, 640x480 and 1920x1080;
+    `verify_images` (each at its own size) or, by default, `default_verification_images` (three sizes);
     every case must have max |diff| <= ABS_TOL_PX and max |diff| / max |disparity| <= REL_TOL.
     Raises `CheckpointError` (bad checkpoint), `VerificationError` (mismatch, with the figures) or `ExportError`.
     """
@@ -475,42 +467,25 @@ def export_model(
     log.info(
         "[1/4] loading the network (%s)", checkpoint if checkpoint is not None else f"random-init seed={seed}"
     )
-    network, source = load_network(checkpoint, seed)
+    network, source = random_network(seed) if checkpoint is None else checkpoint_network(checkpoint)
     if not source.trained:
         log.warning("exporting an UNTRAINED network (%s): mrm.trained=false", source.description)
-    if verify_images is None:
-        images = default_verification_images()
-    else:
-        if not verify_images:
-            raise ExportError("no verification images given")
-        images = [(Path(p).name, read_rgb(Path(p))) for p in verify_images]
+    images = _verification_images(verify_images)
     graph = DisparityGraph(network, net_size, flip).eval()
     metadata = build_metadata(source, net_size, flip, opset)
-    tmp = temporary_path(output)
-    try:
+    with atomic_path(output, suffix=".tmp.onnx") as tmp:
         log.info("[2/4] exporting with %s, opset %d, net size %dx%d", EXPORTER, opset, *net_size)
         export_onnx(graph, tmp, opset)
-        log.info("[3/4] tidying, writing metadata, onnx.checker")
+        log.info("[3/4] tidying, writing metadata, onnx.checker, the service's contract")
         finalize_model(tmp, metadata)
+        check_contract(tmp)
         export_seconds = time.perf_counter() - start
         providers = _providers_to_verify()
         log.info("[4/4] verifying %s against PyTorch on %d images", "+".join(providers), len(images))
         start = time.perf_counter()
         cases = verify(tmp, graph, images, providers)
         verify_seconds = time.perf_counter() - start
-        failed = [c for c in cases if not c.passed]
-        if failed:
-            worst = max(failed, key=lambda c: c.max_abs_diff_px)
-            raise VerificationError(
-                f"ONNX output differs from PyTorch on {len(failed)} of {len(cases)} checks "
-                f"(worst: {worst.name} on {worst.provider}, max |diff| {worst.max_abs_diff_px:.3e} px, "
-                f"rel {worst.rel_diff:.2e}; tolerance {ABS_TOL_PX:g} px / {REL_TOL:g}); nothing written",
-                cases,
-            )
-        os.replace(tmp, output)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+        _check_cases(cases)
     log.info("wrote %s (%.1f MB)", output, output.stat().st_size / 1e6)
     return ExportReport(
         output=output,

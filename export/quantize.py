@@ -17,18 +17,10 @@ images. What stays float:
 The model is optimised at onnxruntime's hardware-independent BASIC level first (constant folding, Pad folded into
 Conv), so each quantized Conv reads its input straight from the previous quantized layer.
 
-Measured at 384x1280 with flip (He-normal random weights with 4 px head biases, the golden test's recipe: no
-trained weights exist yet, and trained weights have other activation statistics, so re-measure with them):
-held-out KITTI frames, mean relative error 1.0e-3, p99 3.6e-3, max |diff| 0.04 px; speed-up on a 2-core Xeon
-(busy, shared machine) x1.05-1.31 on the CPU EP (QLinearConv is ~3x faster than the fp32 convs, but the float
-ConvTransposes (~30 % of the time) and the Quantize/Dequantize/Transpose glue around the float ops eat most of
-it) and none on the OpenVINO EP (x0.95-1.01; quantizing the ConvTransposes too did not help either). With the
-reference initialisation (disparities ~0.01 px) the relative error is 5 % mean: rounding against nearly nothing.
-On the bf16-ready graph (issue 7; convs of channel concats split per part, 49 Convs quantized; mean rel error
-1.1e-3) the single pass through the OpenVINO EP with bf16 took 0.516 s int8 vs 0.488 s for the plain bf16
-graph in the same process (median of 14, machine under some load), x1.5 over fp32 on either EP: on this stack
-int8 is not faster than bf16.
-Calibration at 384x1280 peaks at ~6 GB of RAM (onnxruntime's calibrator runs an unoptimised graph).
+`quantize_model` measures every model it writes against its fp32 graph (`QuantizationReport`), because the error
+and the speed-up depend on the weights' activation statistics and on the execution provider; the figures
+measured so far are in the README. Calibration at 384x1280 needs several GB of RAM (onnxruntime's calibrator
+runs an unoptimised graph).
 
 Error: per pixel |d_int8 - d_fp32| / max(|d_fp32|, 1 % of that image's max |d_fp32|) (the floor keeps near-zero
 disparities from dominating), summarised as mean and 99th percentile over all pixels of the evaluation images.
@@ -38,7 +30,6 @@ Speed-up: median wall time of fp32 / int8 on the same image and session settings
 from __future__ import annotations
 
 import logging
-import os
 import statistics
 import sys
 import tempfile
@@ -51,16 +42,9 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from export.onnx_export import (
-    CPU_EP,
-    INPUT_NAME,
-    OPENVINO_EP,
-    OUTPUT_NAME,
-    ExportError,
-    make_session,
-    read_rgb,
-    temporary_path,
-)
+from export.onnx_export import ExportError, check_contract, make_session, read_rgb
+from model.atomic import atomic_path
+from service.contract import CPU_EP, INPUT_NAME, META_QUANTIZATION, OPENVINO_EP, OUTPUT_NAME
 
 log = logging.getLogger(__name__)
 
@@ -120,7 +104,7 @@ class _ImageReader:
 
     Every batch gets a size not seen before (a repeated size loses columns at its right edge, one per repeat):
     onnxruntime caches a memory pattern for each input shape it sees twice, and for the calibrator's unoptimised
-    graph at 384x1280 each pattern holds ~5 GB (3 KITTI frames of two sizes took 11.2 GB, one frame 6.1 GB).
+    graph at 384x1280 each pattern holds GBs, so repeated sizes would multiply the calibration's memory.
     """
 
     def __init__(self, paths: Sequence[Path]) -> None:
@@ -241,6 +225,35 @@ def _quantize_static(
     )
 
 
+def _write_quantized(
+    fp32_model: Path, target: Path, calibration_images: Sequence[Path]
+) -> tuple[list[str], int]:
+    """Optimise, calibrate and quantize `fp32_model` into `target`, tag it `mrm.quantization`, run the ONNX
+    checker; (the nodes kept float, the number of quantized Convs)."""
+    import onnx
+
+    with tempfile.TemporaryDirectory(prefix=".mrm-quantize-", dir=target.parent) as work:
+        optimized = Path(work) / "fp32_basic.onnx"
+        log.info("quantize: onnxruntime BASIC optimisation")
+        optimize_basic(fp32_model, optimized)
+        kept = float_nodes(onnx.load(str(optimized), load_external_data=False))
+        log.info(
+            "quantize: calibrating on %d images (%d nodes kept float)", len(calibration_images), len(kept)
+        )
+        advice_filter = _DropPreprocessingAdvice()
+        logging.getLogger().addFilter(advice_filter)
+        try:
+            _quantize_static(optimized, target, calibration_images, kept)
+        finally:
+            logging.getLogger().removeFilter(advice_filter)
+    model = onnx.load(str(target))
+    model.metadata_props.add(key=META_QUANTIZATION, value=QUANTIZATION_TAG)
+    onnx.save(model, str(target))
+    onnx.checker.check_model(str(target))
+    dequantized = {o for n in model.graph.node if n.op_type == "DequantizeLinear" for o in n.output}
+    return kept, sum(1 for n in model.graph.node if n.op_type == "Conv" and n.input[0] in dequantized)
+
+
 def quantize_model(
     fp32_model: Path,
     output: Path,
@@ -254,36 +267,12 @@ def quantize_model(
     `evaluation_images` default to the calibration images (then the errors are in-sample). The `mrm.*` metadata
     is kept and `mrm.quantization` added. Raises `ExportError` (one line) when there is nothing to calibrate on.
     """
-    import onnx
-
     if not calibration_images:
         raise ExportError("no calibration images")
     evaluation = list(evaluation_images) if evaluation_images else list(calibration_images)
-    output = Path(output)
-    tmp = temporary_path(output)
-    try:
-        with tempfile.TemporaryDirectory(prefix=".mrm-quantize-", dir=output.parent) as work:
-            optimized = Path(work) / "fp32_basic.onnx"
-            log.info("quantize: onnxruntime BASIC optimisation")
-            optimize_basic(Path(fp32_model), optimized)
-            kept = float_nodes(onnx.load(str(optimized), load_external_data=False))
-            log.info(
-                "quantize: calibrating on %d images (%d nodes kept float)", len(calibration_images), len(kept)
-            )
-            advice_filter = _DropPreprocessingAdvice()
-            logging.getLogger().addFilter(advice_filter)
-            try:
-                _quantize_static(optimized, tmp, calibration_images, kept)
-            finally:
-                logging.getLogger().removeFilter(advice_filter)
-        model = onnx.load(str(tmp))
-        model.metadata_props.add(key="mrm.quantization", value=QUANTIZATION_TAG)
-        onnx.save(model, str(tmp))
-        onnx.checker.check_model(str(tmp))
-        dequantized = {o for n in model.graph.node if n.op_type == "DequantizeLinear" for o in n.output}
-        quantized = sum(1 for n in model.graph.node if n.op_type == "Conv" and n.input[0] in dequantized)
-        del model
-
+    with atomic_path(output, suffix=".tmp.onnx") as tmp:
+        kept, quantized = _write_quantized(Path(fp32_model), tmp, calibration_images)
+        check_contract(tmp)
         log.info("quantize: int8 vs fp32 on %d images", len(evaluation))
         fp32_px = _run_all(Path(fp32_model), evaluation)  # one session at a time: each holds GBs at 384x1280
         int8_px = _run_all(tmp, evaluation)
@@ -291,12 +280,8 @@ def quantize_model(
         rel = np.concatenate([relative_errors(ref, got) for ref, got in pairs])
         max_abs = max(float(np.abs(got.astype(np.float64) - ref).max()) for ref, got in pairs)
         speed, unavailable = measure_speed(Path(fp32_model), tmp, read_rgb(evaluation[0]), timing_runs)
-        os.replace(tmp, output)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return QuantizationReport(
-        output=output,
+        output=Path(output),
         calibration_images=len(calibration_images),
         evaluation_images=len(evaluation),
         quantized_convs=quantized,

@@ -36,8 +36,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from model.network import SIZE_MULTIPLE
 from model.postprocess import FlipBlend, arange, resize_disparity_to_input
+from model.sizes import DEFAULT_NET_SIZE, SIZE_MULTIPLE
 
 #: Largest per-axis shrink factor (input size / network size) still resized by nearest neighbour like the
 #: reference; axes that shrink more get the antialiased filter (see the module docstring).
@@ -89,7 +89,7 @@ class DisparityGraph(nn.Module):
     """
 
     def __init__(
-        self, network: nn.Module, net_size: tuple[int, int] = (384, 1280), flip: bool = True
+        self, network: nn.Module, net_size: tuple[int, int] = DEFAULT_NET_SIZE, flip: bool = True
     ) -> None:
         super().__init__()
         net_h, net_w = net_size

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib.metadata
+import importlib.resources
 import math
 import shutil
 from pathlib import Path
@@ -276,6 +277,31 @@ def test_graph_that_disagrees_with_pytorch_fails_and_writes_nothing(
     assert _last_error_line(captured.err).startswith("mrm-export: error: ONNX output differs from PyTorch")
     assert not output.exists()
     assert list(output.parent.iterdir()) == []
+
+
+def test_export_whose_metadata_the_service_refuses_is_not_written(
+    tmp_path: Path, capsys, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A producer bug (a negative baseline in the metadata) is caught by the service's own parser before the
+    file is written: exit 1 with the parser's reason in one line, no output file, no temporary file."""
+    monkeypatch.setattr(onnx_export, "KITTI_BASELINE_M", -0.54)
+    output = tmp_path / "out" / "model.onnx"
+    argv = ["--random-init", "--net-size", "64x128", "--no-flip", "--output", str(output)]
+    assert main(argv) == 1
+    line = _last_error_line(capsys.readouterr().err)
+    assert line.startswith("mrm-export: error: the model breaks the service's contract:")
+    assert "mrm.train_baseline_m='-0.54' must be positive" in line
+    assert not output.exists()
+    assert list(output.parent.iterdir()) == []
+
+
+def test_default_verification_images_come_from_the_package() -> None:
+    """The shipped frame is the tests' KITTI frame, byte for byte, and the set has the three sizes."""
+    shipped = importlib.resources.files("export").joinpath("verify_data").joinpath(onnx_export.VERIFY_FRAME)
+    assert shipped.read_bytes() == KITTI_LEFT.read_bytes()
+    images = onnx_export.default_verification_images()
+    assert [image.shape for _, image in images] == [(375, 1242, 3), (480, 640, 3), (1080, 1920, 3)]
+    assert all(image.dtype == np.uint8 and image.std() > 10 for _, image in images)
 
 
 @pytest.mark.slow

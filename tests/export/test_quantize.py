@@ -16,9 +16,10 @@ import pytest
 import torch
 
 from export.cli import main
-from export.onnx_export import load_network, read_rgb
+from export.onnx_export import read_rgb
 from export.quantize import FLOAT_MODULES, relative_errors
 from export.wrapper import DisparityGraph
+from model.checkpoint import load_checkpoint
 from tests.conftest import DATA, KITTI_LEFT, KITTI_RIGHT
 from tests.export.test_onnx_export import write_he_checkpoint
 
@@ -81,8 +82,7 @@ def test_int8_model_quantizes_convs_and_keeps_heads_and_post_processing_float(qu
 
 def test_int8_disparity_stays_close_to_fp32_pytorch_on_held_out_images(quantized) -> None:
     output, checkpoint, _ = quantized
-    network, _ = load_network(checkpoint)
-    graph = DisparityGraph(network, NET_SIZE, True).eval()
+    graph = DisparityGraph(load_checkpoint(checkpoint), NET_SIZE, True).eval()
     session = ort.InferenceSession(str(output), providers=["CPUExecutionProvider"])
     errors = []
     for image in [

@@ -1,15 +1,14 @@
-"""Reduced precision against fp32 on real images (issue 7): the exported graph through OpenVINO with bf16 inference
+"""Reduced precision against fp32 on real images: the exported graph through OpenVINO with bf16 inference
 precision, and the int8 QDQ model of `export.quantize` through the CPU EP and OpenVINO.
 
-Error per image: mean |d - d_fp32| / mean |d_fp32| (the issue's "mean relative"), d_fp32 from onnxruntime's CPU
+Error per image: mean |d - d_fp32| / mean |d_fp32| (the "mean relative" error), d_fp32 from onnxruntime's CPU
 EP in float32 on the same graph. Tolerances below.
 
 No trained weights exist yet, so the network is RANDOM, and its activations are distributed unlike a trained
 network's: these figures say that the reduced-precision paths compute the same function, not how a trained model
 fares; re-measure when trained weights exist. The weights are the golden test's recipe (tests/model/test_golden.py:
 He-normal weights, disparity heads biased to 4 px), not the default initialisation: the default init's zero head
-biases give disparities of ~0.01 px, on which a relative error measures rounding noise against nearly nothing
-(int8 then shows ~4 %, against ~0.2 % on the recipe network, whose disparities are ~5 px).
+biases give disparities of ~0.01 px, on which a relative error measures rounding noise against nearly nothing.
 
 The single-pass model (`flip=False`) at the served net size 384x1280 is used: half the work of the flip model and
 the same arithmetic (bf16 index precision problems only show past 256 columns, so a small net size would hide
@@ -30,7 +29,7 @@ from tests.conftest import DATA, KITTI_LEFT, KITTI_RIGHT
 
 pytestmark = pytest.mark.slow
 
-#: bf16 keeps 8 significant bits (relative step 2^-8 = 0.4 %); the issue's limit for the served default is 1 %.
+#: bf16 keeps 8 significant bits (relative step 2^-8 = 0.4 %); the limit for the served default is 1 %.
 BF16_TOLERANCE = 0.01
 #: The same limit for int8: a configuration that misses it must not be served by default.
 INT8_TOLERANCE = 0.01
