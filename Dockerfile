@@ -20,10 +20,8 @@ COPY requirements/serve.lock /tmp/src/requirements/serve.lock
 RUN python -m pip install --require-hashes --no-deps -r /tmp/src/requirements/serve.lock
 
 # The project itself, with no dependency resolution and the locked setuptools (no build isolation): only the
-# service package, and model/'s torch-free command-line helpers that service/cli.py and service/predict.py
-# import (model/__init__.py imports nothing eagerly). No torch, no export/.
+# service package (it imports nothing from model/ or export/). No torch.
 COPY pyproject.toml README.md /tmp/src/
-COPY model/__init__.py model/cli_common.py /tmp/src/model/
 COPY service/ /tmp/src/service/
 RUN python -m pip install --no-deps --no-build-isolation /tmp/src \
     && rm -rf /tmp/src \

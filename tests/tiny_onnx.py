@@ -17,7 +17,8 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from service.session import INPUT_NAME, OUTPUT_NAME
+from service import contract
+from service.contract import INPUT_NAME, OUTPUT_NAME
 
 OPSET = 18
 #: The offsets of the flip and no-flip variants differ, so a benchmark comparing the two sees two models.
@@ -27,16 +28,16 @@ FLIP_OFFSET, NOFLIP_OFFSET = 1.5, 1.0
 def tiny_metadata(net_size: tuple[int, int], flip: bool) -> dict[str, str]:
     """The `mrm.*` metadata_props of an untrained export at `net_size` (H, W)."""
     return {
-        "mrm.version": "0.0-test",
-        "mrm.trained": "false",
-        "mrm.checkpoint_sha256": "",
-        "mrm.net_height": str(net_size[0]),
-        "mrm.net_width": str(net_size[1]),
-        "mrm.flip": "true" if flip else "false",
-        "mrm.train_baseline_m": "0.54",
-        "mrm.train_focal_ratio": "0.58",
-        "mrm.opset": str(OPSET),
-        "mrm.source": "tests/tiny_onnx.py",
+        contract.META_VERSION: "0.0-test",
+        contract.META_TRAINED: "false",
+        contract.META_CHECKPOINT_SHA256: "",
+        contract.META_NET_HEIGHT: str(net_size[0]),
+        contract.META_NET_WIDTH: str(net_size[1]),
+        contract.META_FLIP: "true" if flip else "false",
+        contract.META_TRAIN_BASELINE_M: "0.54",
+        contract.META_TRAIN_FOCAL_RATIO: "0.58",
+        contract.META_OPSET: str(OPSET),
+        contract.META_SOURCE: "tests/tiny_onnx.py",
     }
 
 
