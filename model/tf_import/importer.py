@@ -10,7 +10,7 @@ The import maps each model variable onto the parameter that `model.tf_import.nam
 `global_step`/`Variable`, should a re-saved checkpoint hold one), and refuses a checkpoint with a missing, an
 extra, a mis-shaped or a non-float32 variable, listing them. It is exact, not approximate: `ConvReLU` and
 `DeconvReLU` reproduce TF 'SAME' padding and the warps reproduce the reference sampler, so the imported
-network gives the TF network's outputs (tests/model/test_tf_import.py).
+network gives the TF network's outputs (tests/model/tf_import/test_importer.py).
 
 TensorFlow (`tensorflow-cpu`, the `tf-import` extra) is imported only when a checkpoint is read.
 """
@@ -224,6 +224,50 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def write_imported_checkpoint(
+    prefix: Path,
+    output: Path,
+    *,
+    dataset: str = "kitti",
+    trained_on: str | None = None,
+    source: str | None = None,
+    train_config: Mapping[str, Any] | None = None,
+) -> dict[str, torch.Tensor]:
+    """Import the TF1 checkpoint at `prefix` (see `resolve_prefix`) and write it to `output` (atomically).
+
+    The checkpoint records `trained=True`, `source` (default `tf-import:<prefix name>`) and a `train_config`
+    with the TF checkpoint's name and step, the `dataset` and its frame size (`FRAME_HW`), `trained_on` when
+    given, and the entries of `train_config` (e.g. the training camera, `baseline_m` / `focal_ratio`).
+    Returns the imported state_dict. Raises as `import_tf_checkpoint`, `OSError` when `output` cannot be written.
+    """
+    prefix = resolve_prefix(prefix)
+    config = ModelConfig()
+    state = import_tf_checkpoint(prefix, config)
+    with torch.device("meta"):  # no random initialisation of 42.6 M weights that are replaced anyway
+        net = build_model(config)
+    net.load_state_dict(state, assign=True)  # strict: every key, every shape
+    recorded: dict[str, Any] = {
+        "tf_checkpoint": prefix.name,
+        "tf_step": _tf_step(prefix),
+        "dataset": dataset,
+        "frame_height": FRAME_HW[dataset][0],
+        "frame_width": FRAME_HW[dataset][1],
+    }
+    if trained_on:
+        recorded["trained_on"] = trained_on
+    recorded.update(train_config or {})
+    save_checkpoint(
+        output,
+        net,
+        config,
+        step=0,
+        source=source or f"tf-import:{prefix.name}",
+        trained=True,
+        train_config=recorded,
+    )
+    return state
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of `mrm-import-tf`; returns the exit status (bad arguments exit 2 from the parser)."""
     parser = build_parser()
@@ -232,37 +276,16 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--output must end in .pt, got {args.output}")
     setup_logging(args.verbose)
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")  # TF C++ INFO/WARNING lines (not the pre-init notice)
-    config = ModelConfig()
     try:
-        prefix = resolve_prefix(args.prefix)
-        state = import_tf_checkpoint(prefix, config)
-        with torch.device("meta"):  # no random initialisation of 42.6 M weights that are replaced anyway
-            net = build_model(config)
-        net.load_state_dict(state, assign=True)  # strict: every key, every shape
-        train_config: dict[str, Any] = {
-            "tf_checkpoint": prefix.name,
-            "tf_step": _tf_step(prefix),
-            "dataset": args.dataset,
-            "frame_height": FRAME_HW[args.dataset][0],
-            "frame_width": FRAME_HW[args.dataset][1],
-        }
-        if args.trained_on:
-            train_config["trained_on"] = args.trained_on
-        save_checkpoint(
-            args.output,
-            net,
-            config,
-            step=0,
-            source=f"tf-import:{prefix.name}",
-            trained=True,
-            train_config=train_config,
+        state = write_imported_checkpoint(
+            args.prefix, args.output, dataset=args.dataset, trained_on=args.trained_on
         )
     except (CheckpointError, ImportError) as exc:
         fail(PROG, str(exc))
     except OSError as exc:
         fail(PROG, f"{type(exc).__name__}: {exc}")
     n_params = sum(v.numel() for v in state.values())
-    log.info("wrote %s: %d tensors, %d parameters, from %s", args.output, len(state), n_params, prefix)
+    log.info("wrote %s: %d tensors, %d parameters, from %s", args.output, len(state), n_params, args.prefix)
     return 0
 
 
