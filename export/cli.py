@@ -65,8 +65,8 @@ def build_parser() -> OneLineArgumentParser:
         "--verify-images",
         type=Path,
         metavar="DIR",
-        help="verify on the images in DIR at their own sizes (default: real KITTI frames from ../shared/data "
-        "at 1242x375, 640x480 and 1920x1080)",
+        help="verify on the images in DIR at their own sizes (default: the repository's KITTI frames in "
+        "tests/data at 1242x375, 640x480 and 1920x1080)",
     )
     parser.add_argument(
         "--quantize", choices=["int8"], help="write a static int8 (QDQ) model instead of fp32"

@@ -74,7 +74,8 @@ REL_TOL = 1e-4
 KITTI_BASELINE_M = 0.54
 KITTI_FOCAL_RATIO = 721.5377 / 1242.0
 
-DATA_DIR = Path(__file__).resolve().parents[2] / "shared" / "data"
+#: The sample data the repository carries (tests/data): the default verification images.
+DATA_DIR = Path(__file__).resolve().parents[1] / "tests" / "data"
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".tif", ".tiff")
 OPENVINO_EP = "OpenVINOExecutionProvider"
 CPU_EP = "CPUExecutionProvider"
@@ -231,6 +232,14 @@ def build_metadata(
         "mrm.opset": str(opset),
         "mrm.source": source.description,
     }
+
+
+def _checked_extra_metadata(extra: Mapping[str, str], built: Mapping[str, str]) -> dict[str, str]:
+    """A copy of `extra`; ExportError for a key outside `mrm.*` or one that `built` already has."""
+    for key in extra:
+        if not key.startswith("mrm.") or key in built:
+            raise ExportError(f"extra metadata key {key!r} must be a new mrm.* key")
+    return dict(extra)
 
 
 def export_onnx(graph: DisparityGraph, path: Path, opset: int) -> None:
@@ -459,6 +468,7 @@ def export_model(
     opset: int = DEFAULT_OPSET,
     seed: int = 0,
     verify_images: Sequence[Path] | None = None,
+    extra_metadata: Mapping[str, str] | None = None,
 ) -> ExportReport:
     """Export, check and verify; the model appears at `output` only if everything passed.
 
@@ -466,6 +476,8 @@ def export_model(
     Verification: onnxruntime (CPU EP, and the OpenVINO EP when it is installed) against the PyTorch module on
     `verify_images` (each at its own size) or, by default, real KITTI frames at 1242x375, 640x480 and 1920x1080;
     every case must have max |diff| <= ABS_TOL_PX and max |diff| / max |disparity| <= REL_TOL.
+    `extra_metadata` adds `mrm.*` keys of the caller's (e.g. `mrm.source_sha256`, the archive the weights came
+    from); it may not replace a key the export writes itself.
     Raises `CheckpointError` (bad checkpoint), `VerificationError` (mismatch, with the figures) or `ExportError`.
     """
     output = Path(output)
@@ -486,6 +498,7 @@ def export_model(
         images = [(Path(p).name, read_rgb(Path(p))) for p in verify_images]
     graph = DisparityGraph(network, net_size, flip).eval()
     metadata = build_metadata(source, net_size, flip, opset)
+    metadata.update(_checked_extra_metadata(extra_metadata or {}, metadata))
     tmp = temporary_path(output)
     try:
         log.info("[2/4] exporting with %s, opset %d, net size %dx%d", EXPORTER, opset, *net_size)
