@@ -1,10 +1,48 @@
 # The monoResMatch depth service: FastAPI + onnxruntime on CPU (CPU and OpenVINO execution providers), no torch.
 #
 #   mrm-export --checkpoint ckpt.pt --output models/monoresmatch.onnx   # see models/README.md
-#   docker build -t monoresmatch-serve .
+#   docker build -t monoresmatch-serve .                                # serves what models/ holds
+#   docker build --build-arg WEIGHTS=cs_kitti -t monoresmatch-serve .   # or: the authors' released model
 #   docker run --rm -p 8000:8000 monoresmatch-serve                     # or: -v "$PWD/models:/models:ro"
 #
 # Settings are MRM_* environment variables (MRM_PORT, MRM_THREADS, MRM_PROVIDER, MRM_MAX_UPLOAD_BYTES, ...).
+
+# ---- Stage 1, optional: one of the authors' released models -> /out/monoresmatch.onnx (`mrm-weights fetch`).
+#   --build-arg WEIGHTS=NAME                    download NAME from Google Drive (names: `mrm-weights list`)
+#   --build-arg WEIGHTS_SOURCE=path/in/context  with WEIGHTS=NAME: that zip / tar / folder of the build context
+#                                               instead (not under docs/, scripts/ or tests/: .dockerignore)
+#   --build-arg WEIGHTS_NET_SIZE=HxW            network input size (default 384x1280)
+# Without WEIGHTS this stage installs nothing and /out stays empty; torch and TensorFlow never reach the image.
+FROM python:3.11-slim AS weights
+ARG WEIGHTS=""
+ARG WEIGHTS_SOURCE=""
+ARG WEIGHTS_NET_SIZE=384x1280
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PIP_ROOT_USER_ACTION=ignore \
+    TF_CPP_MIN_LOG_LEVEL=2
+COPY pyproject.toml README.md /src/
+COPY model/ /src/model/
+COPY export/ /src/export/
+COPY service/ /src/service/
+# The export verifies the ONNX on these KITTI frames (an editable install finds them in /src/tests/data).
+COPY tests/data/kitti2015_stereo_sample/training/image_2/ /src/tests/data/kitti2015_stereo_sample/training/image_2/
+COPY tests/data/kitti_object_lidar_sample/training/image_2/ /src/tests/data/kitti_object_lidar_sample/training/image_2/
+# The archive, if any (pyproject.toml stands in when there is none: COPY needs a source).
+COPY ${WEIGHTS_SOURCE:-pyproject.toml} /tmp/weights-source
+RUN set -eu; mkdir -p /out; \
+    if [ -z "$WEIGHTS" ]; then \
+      if [ -n "$WEIGHTS_SOURCE" ]; then echo "weights: WEIGHTS_SOURCE needs WEIGHTS=NAME too (see mrm-weights list)" >&2; exit 1; fi; \
+      exit 0; \
+    fi; \
+    python -m pip install "torch==2.13.0"; \
+    python -m pip install -e "/src[weights]"; \
+    if [ -n "$WEIGHTS_SOURCE" ]; then set -- --source /tmp/weights-source; else set --; fi; \
+    mrm-weights fetch "$WEIGHTS" --output-dir /tmp/models --net-size "$WEIGHTS_NET_SIZE" "$@"; \
+    mv "/tmp/models/$WEIGHTS.onnx" /out/monoresmatch.onnx
+
+# ---- Stage 2: the service.
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
@@ -26,6 +64,7 @@ RUN python -m pip install "/tmp/src[serve]" \
 
 # The model: whatever models/ holds at build time (export it there first), or a volume mounted on /models.
 COPY models/ /models/
+COPY --from=weights /out/ /models/
 
 USER 10001:10001
 WORKDIR /srv

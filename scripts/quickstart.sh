@@ -1,16 +1,30 @@
 #!/usr/bin/env bash
 # Fresh machine -> a working depth endpoint on http://127.0.0.1:${MRM_PORT:-8000}.
+#   bash scripts/quickstart.sh --weights NAME  # the authors' released model NAME (e.g. cs_kitti): download,
+#                                              # import, export models/NAME.onnx and serve it
+#   bash scripts/quickstart.sh path/ckpt.pt    # exports that checkpoint to models/monoresmatch.onnx and serves it
 #   bash scripts/quickstart.sh                 # exports an UNTRAINED (random-init) network and serves it
-#   bash scripts/quickstart.sh path/ckpt.pt    # exports that checkpoint and serves it
-# The model goes to models/monoresmatch.onnx (the path the Docker image serves).
+# `.venv/bin/mrm-weights list` shows the released models (after a --weights run has installed it).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh export,serve
+HOST=${MRM_HOST:-127.0.0.1}
+PORT=${MRM_PORT:-8000}
 mkdir -p models
+if [ "${1:-}" = "--weights" ]; then
+  if [ $# -ne 2 ]; then
+    echo "quickstart: --weights needs one model name, e.g. --weights cs_kitti (see: mrm-weights list)" >&2
+    exit 2
+  fi
+  bash scripts/setup.sh export,serve,weights
+  .venv/bin/mrm-weights fetch "$2" --output-dir models
+  exec .venv/bin/mrm-serve --model "models/$2.onnx" --host "$HOST" --port "$PORT"
+fi
+bash scripts/setup.sh export,serve
 if [ $# -ge 1 ]; then
   .venv/bin/mrm-export --checkpoint "$1" --output models/monoresmatch.onnx
 else
   echo "quickstart: no checkpoint given: exporting an UNTRAINED network (random weights): its depth is meaningless" >&2
+  echo "quickstart: for real depth use the authors' trained weights: bash scripts/quickstart.sh --weights cs_kitti (all eight: mrm-weights list)" >&2
   .venv/bin/mrm-export --random-init --output models/monoresmatch.onnx
 fi
-exec .venv/bin/mrm-serve --model models/monoresmatch.onnx --host "${MRM_HOST:-127.0.0.1}" --port "${MRM_PORT:-8000}"
+exec .venv/bin/mrm-serve --model models/monoresmatch.onnx --host "$HOST" --port "$PORT"

@@ -1,0 +1,435 @@
+"""Fetch one of the authors' released models and turn it into a verified ONNX plus a checkpoint of ours.
+
+`fetch_model(model, output_dir, source=...)`:
+
+1. obtain the archive: the model's Google Drive file by id (a Drive folder when the id is one), a mirror URL,
+   or a local archive or folder. Downloads go through gdown (Drive's confirmation pages, resume with an HTTP
+   Range request, a `.part` file renamed on completion) into the cache, `$XDG_CACHE_HOME/monoresmatch/downloads`
+   (default `~/.cache/monoresmatch`), with the sha256 beside each entry: a second fetch re-hashes the cached
+   file, finds it intact and sends no request;
+2. unpack a zip or a tar (any compression) into a temporary folder of the cache;
+3. find the TF1 checkpoint inside: `checkpoint` + `model-N.index` + `model-N.data-*`;
+4. import it exactly (`model.tf_import.importer.write_imported_checkpoint`) to `NAME.pt` and export the verified
+   ONNX `NAME.onnx` (`export.onnx_export.export_model`) with `mrm.trained=true`, `mrm.source` (name and URL or
+   file name), `mrm.source_sha256` and the training camera of the registry.
+
+Nothing appears in `output_dir` unless every step passed (atomic renames); a failure is one `WeightsError` line.
+Why through our own checkpoint: the ONNX is verified against the PyTorch network, and the PyTorch network
+against TensorFlow by the importer's tests, so the served model is the authors' network, not an approximation.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import re
+import shutil
+import sys
+import tarfile
+import tempfile
+import zipfile
+import zlib
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+from urllib.parse import urlsplit
+
+from tqdm import tqdm
+
+from export.weights_registry import ReleasedModel
+from model.atomic import atomic_path, write_bytes_atomic
+
+if TYPE_CHECKING:
+    from export.onnx_export import ExportReport
+
+log = logging.getLogger(__name__)
+
+#: What gdown fetches for a Drive file id (the README's `open?id=` link names the same file).
+DRIVE_DOWNLOAD_URL = "https://drive.google.com/uc?id={id}"
+CACHE_SUBDIR = "monoresmatch"
+_TIMEOUT_S = (20.0, 120.0)  # connect, between bytes
+_RETRIES = 3
+_NETWORK_REASONS = (
+    r"Failed to resolve '[^']+'",
+    r"Connection refused",
+    r"Network is unreachable",
+    r"timed out",
+    r"Connection reset by peer",
+)
+
+
+class WeightsError(RuntimeError):
+    """Fetching, unpacking or finding the weights failed (one-line reason)."""
+
+
+@dataclass(frozen=True)
+class Artefact:
+    """The downloaded or local archive (a file) or unpacked Drive folder (a directory)."""
+
+    path: Path
+    sha256: str
+    origin: str  # URL or file name, for `mrm.source`
+    cached: bool  # an entry of the download cache (removed again when it is not a usable archive)
+
+
+@dataclass(frozen=True)
+class FetchResult:
+    onnx: Path
+    checkpoint: Path
+    source_sha256: str
+    origin: str
+    exported: bool  # False: the files were already up to date
+    report: ExportReport | None = None  # when exported
+
+
+def cache_root() -> Path:
+    """`$XDG_CACHE_HOME/monoresmatch`, default `~/.cache/monoresmatch`."""
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / CACHE_SUBDIR
+
+
+def sha256_of(path: Path) -> str:
+    """sha256 of a file; of a folder, the sha256 of its sorted `relative/path<TAB>file sha256` lines."""
+    if path.is_dir():
+        lines = [
+            f"{item.relative_to(path).as_posix()}\t{sha256_of(item)}\n"
+            for item in sorted(path.rglob("*"))
+            if item.is_file()
+        ]
+        return hashlib.sha256("".join(lines).encode()).hexdigest()
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def public_url(url: str) -> str:
+    """`url` without credentials, query or fragment (what the metadata and messages show)."""
+    parts = urlsplit(url)
+    host = parts.hostname or ""
+    port = f":{parts.port}" if parts.port else ""
+    return f"{parts.scheme}://{host}{port}{parts.path}"
+
+
+# ----------------------------------------------------------------------------------------------- download
+
+
+def _network_reason(exc: BaseException) -> str | None:
+    """A short reason when `exc` (or its cause) is a failed connection, else None."""
+    import requests
+
+    chain: list[BaseException] = []
+    current: BaseException | None = exc
+    while current is not None and len(chain) < 8:
+        chain.append(current)
+        current = current.__cause__ or current.__context__
+    if not any(isinstance(e, requests.ConnectionError | requests.Timeout) for e in chain):
+        return None
+    text = " ".join(str(e) for e in chain)
+    for pattern in _NETWORK_REASONS:
+        if match := re.search(pattern, text):
+            return match[0]
+    return "no connection"
+
+
+class _NotAFile(WeightsError):
+    """Google Drive gave no file for the id (it may be a folder, or refuse: quota, permissions)."""
+
+
+def _short(exc: BaseException, limit: int = 240) -> str:
+    """`exc` as one line of at most `limit` characters (gdown's messages span several)."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _gdown_error(exc: Exception, url: str) -> WeightsError:
+    import requests
+    from gdown.exceptions import FileURLRetrievalError
+
+    if isinstance(exc, FileURLRetrievalError):
+        return _NotAFile(_short(exc))
+    if isinstance(exc, requests.HTTPError) and exc.response is not None:
+        return WeightsError(f"HTTP {exc.response.status_code} {exc.response.reason} for {public_url(url)}")
+    reason = _network_reason(exc)
+    if reason is not None:
+        return WeightsError(f"cannot reach {urlsplit(url).hostname} ({reason})")
+    return WeightsError(
+        f"download of {public_url(url)} failed: {_short(exc)}; run the same command again to resume"
+    )
+
+
+def download_file(url: str, dest: Path, *, drive: bool = False) -> None:
+    """Download `url` to `dest` with gdown: a resumable `.part` beside `dest`, renamed on completion.
+
+    `drive` keeps gdown's Google Drive cookies (confirmation pages); a mirror is a plain GET, resumed with a
+    Range request when a `.part` of an earlier try is there. Raises `WeightsError` (HTTP status, no network,
+    an incomplete transfer: the `.part` stays for the next try; `_NotAFile`: Drive gave no file).
+    """
+    import gdown
+    import requests
+    from gdown.exceptions import DownloadError
+
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    with tqdm(desc=f"download {dest.name}", unit="B", unit_scale=True, file=sys.stderr, disable=None) as bar:
+
+        def progress(done: int, total: int | None) -> None:
+            bar.total = total
+            bar.update(done - bar.n)
+
+        try:
+            gdown.download(
+                url=url,
+                output=str(dest),
+                quiet=True,
+                resume=True,
+                progress=progress,
+                use_cookies=drive,
+                timeout=_TIMEOUT_S,
+                retries=_RETRIES,
+            )
+        except (requests.RequestException, DownloadError, OSError) as exc:
+            raise _gdown_error(exc, url) from exc
+
+
+def download_drive_folder(folder_id: str, dest: Path) -> None:
+    """A Drive folder into `dest` (downloaded into `dest.part/`, renamed on completion)."""
+    import gdown
+    import requests
+    from gdown.exceptions import DownloadError
+
+    part = dest.with_name(dest.name + ".part")
+    part.mkdir(parents=True, exist_ok=True)
+    try:
+        gdown.download_folder(
+            id=folder_id, output=str(part), quiet=False, resume=True, timeout=_TIMEOUT_S, retries=_RETRIES
+        )
+    except (requests.RequestException, DownloadError, OSError) as exc:
+        raise _gdown_error(exc, DRIVE_DOWNLOAD_URL.format(id=folder_id)) from exc
+    os.replace(part, dest)
+
+
+def _download_from_drive(model: ReleasedModel, dest: Path) -> None:
+    """The model's Drive id as a file, else as a folder. Raises `WeightsError` naming the browser route."""
+    hint = (
+        f"download {model.drive_url} in a browser and run `mrm-weights fetch {model.name} --source FILE` "
+        "(or --source URL of a mirror)"
+    )
+    try:
+        try:
+            download_file(DRIVE_DOWNLOAD_URL.format(id=model.drive_id), dest, drive=True)
+        except _NotAFile as file_error:
+            log.info("Drive id %s is not a file (%s); trying it as a folder", model.drive_id, file_error)
+            try:
+                download_drive_folder(model.drive_id, dest)
+            except WeightsError as folder_error:
+                raise WeightsError(
+                    f"Google Drive gives neither a file nor a folder for {model.drive_url} "
+                    f"(as a file: {file_error}; as a folder: {folder_error})"
+                ) from folder_error
+    except WeightsError as exc:
+        raise WeightsError(f"cannot download {model.name}: {exc}; {hint}") from exc
+
+
+def _cached(entry: Path) -> str | None:
+    """The sha256 of a complete cache entry, or None (absent, or its content changed: then it is removed)."""
+    if not entry.exists():
+        return None
+    digest_file = entry.with_name(entry.name + ".sha256")
+    digest = sha256_of(entry)
+    recorded = digest_file.read_text().strip() if digest_file.is_file() else None
+    if recorded not in (None, digest):
+        log.warning(
+            "cached %s changed since it was downloaded (sha256 %s): downloading it again", entry, digest
+        )
+        _remove_entry(entry)
+        return None
+    if recorded is None:
+        write_bytes_atomic(digest_file, f"{digest}\n".encode())
+    return digest
+
+
+def _remove_entry(entry: Path) -> None:
+    if entry.is_dir():
+        shutil.rmtree(entry)
+    else:
+        entry.unlink(missing_ok=True)
+    entry.with_name(entry.name + ".sha256").unlink(missing_ok=True)
+
+
+def download_cached(model: ReleasedModel, url: str | None, cache: Path) -> Artefact:
+    """The model's Drive file (`url=None`) or `url`, from the cache or downloaded into it."""
+    key = url or DRIVE_DOWNLOAD_URL.format(id=model.drive_id)
+    entry = cache / "downloads" / f"{model.name}-{hashlib.sha256(key.encode()).hexdigest()[:16]}"
+    origin = public_url(url) if url else model.drive_url
+    digest = _cached(entry)
+    if digest is not None:
+        log.info("%s: cached %s (sha256 %s), no download", model.name, entry, digest)
+        return Artefact(entry, digest, origin, cached=True)
+    if url is None:
+        _download_from_drive(model, entry)
+    else:
+        try:
+            download_file(url, entry)
+        except WeightsError as exc:
+            raise WeightsError(f"cannot download {model.name}: {exc}") from exc
+    digest = sha256_of(entry)
+    write_bytes_atomic(entry.with_name(entry.name + ".sha256"), f"{digest}\n".encode())
+    return Artefact(entry, digest, origin, cached=True)
+
+
+def obtain(model: ReleasedModel, source: str | None, cache: Path) -> Artefact:
+    """`source`: None (the model's Drive id), an http(s) URL, or a local archive file or folder."""
+    if source is None or source.startswith(("http://", "https://")):
+        return download_cached(model, source, cache)
+    if "://" in source:
+        raise WeightsError(f"--source {source!r}: only http(s) URLs and local files are supported")
+    path = Path(source).expanduser()
+    if not path.exists():
+        raise WeightsError(f"--source {source}: no such file or folder")
+    return Artefact(path, sha256_of(path), f"file {path.name}", cached=False)
+
+
+# ---------------------------------------------------------------------------------- unpack and locate
+
+
+def unpack(artefact: Artefact, work: Path) -> Path:
+    """The folder holding the archive's files: `artefact.path` itself for a folder, else its zip or tar
+    extracted into `work`. Raises `WeightsError` for anything else or a damaged archive; a damaged cache entry
+    is removed, so that the next fetch downloads it again."""
+    path = artefact.path
+    if path.is_dir():
+        return path
+    try:
+        if zipfile.is_zipfile(path):
+            with zipfile.ZipFile(path) as archive:
+                for member in tqdm(
+                    archive.infolist(), desc="unpack", unit="file", file=sys.stderr, disable=None
+                ):
+                    archive.extract(member, work)  # zipfile drops absolute paths and '..' parts
+            return work
+        if tarfile.is_tarfile(str(path)):
+            with tarfile.open(path) as archive:
+                archive.extractall(work, filter="data")  # no links out of `work`, no devices
+            return work
+        problem = "is not a zip or tar archive"
+    except (zipfile.BadZipFile, tarfile.TarError, EOFError, zlib.error, NotImplementedError) as exc:
+        problem = f"is a damaged archive ({_short(exc)})"
+    size = path.stat().st_size
+    message = f"{artefact.origin} {problem} ({size} bytes, sha256 {artefact.sha256[:12]}...; truncated?)"
+    if artefact.cached:
+        _remove_entry(path)
+        message += "; removed from the cache, the next fetch downloads it again"
+    raise WeightsError(message)
+
+
+def _visible(path: Path, root: Path) -> bool:
+    """Not macOS archive debris (`__MACOSX/`, `._name`)."""
+    parts = path.relative_to(root).parts
+    return "__MACOSX" not in parts and not any(part.startswith("._") for part in parts)
+
+
+def locate_checkpoint(folder: Path, label: str) -> Path:
+    """The TF1 checkpoint prefix (`.../model-N`) in `folder` or below.
+
+    A folder with a `checkpoint` file resolves to the prefix that file names (`importer.resolve_prefix`);
+    without one, a single `model-N.index` is taken. Raises `WeightsError` for none, several, or a prefix
+    without its `.data-*` shard.
+    """
+    from model.checkpoint import CheckpointError
+    from model.tf_import.importer import resolve_prefix
+
+    indexes = [p for p in sorted(folder.rglob("*.index")) if _visible(p, folder)]
+    with_state = sorted({p.parent for p in indexes if (p.parent / "checkpoint").is_file()})
+    try:
+        prefixes = [resolve_prefix(d) for d in with_state] or [p.with_suffix("") for p in indexes]
+    except CheckpointError as exc:
+        raise WeightsError(f"{label}: {exc}") from exc
+    if not prefixes:
+        raise WeightsError(
+            f"{label} holds no TensorFlow checkpoint (checkpoint + model-N.index + model-N.data-*)"
+        )
+    if len(prefixes) > 1:
+        found = ", ".join(p.relative_to(folder).as_posix() for p in prefixes)
+        raise WeightsError(f"{label} holds several TensorFlow checkpoints ({found}); unpack it and pick one")
+    prefix = prefixes[0]
+    if not list(prefix.parent.glob(f"{prefix.name}.data-*")):
+        raise WeightsError(f"{label}: {prefix.name}.index has no {prefix.name}.data-* shard beside it")
+    return prefix
+
+
+# ------------------------------------------------------------------------------------------- import, export
+
+
+def is_up_to_date(
+    onnx_path: Path, checkpoint: Path, sha256: str, net_size: tuple[int, int], flip: bool
+) -> bool:
+    """True when both files exist and the ONNX came from the archive `sha256` at this net size and flip."""
+    if not (onnx_path.is_file() and checkpoint.is_file()):
+        return False
+    import onnx
+
+    try:
+        props = {p.key: p.value for p in onnx.load(str(onnx_path), load_external_data=False).metadata_props}
+    except Exception:  # any unreadable file is simply not up to date
+        return False
+    wanted = {
+        "mrm.source_sha256": sha256,
+        "mrm.net_height": str(net_size[0]),
+        "mrm.net_width": str(net_size[1]),
+        "mrm.flip": "true" if flip else "false",
+    }
+    return all(props.get(key) == value for key, value in wanted.items())
+
+
+def fetch_model(
+    model: ReleasedModel,
+    output_dir: Path,
+    *,
+    source: str | None = None,
+    net_size: tuple[int, int] = (384, 1280),
+    flip: bool = True,
+    verify_images: Sequence[Path] | None = None,
+    force: bool = False,
+) -> FetchResult:
+    """Obtain, unpack, import and export `model` to `output_dir/NAME.onnx` and `output_dir/NAME.pt`.
+
+    Skips the import and export when both files are up to date (`is_up_to_date`) unless `force`. Raises
+    `WeightsError`, `model.checkpoint.CheckpointError` (not a monoResMatch checkpoint: the importer's list of
+    missing / extra / mis-shaped variables), `export.onnx_export.ExportError` and `ImportError` (no TensorFlow).
+    """
+    from export.onnx_export import export_model
+    from model.tf_import.importer import write_imported_checkpoint
+
+    cache = cache_root()
+    artefact = obtain(model, source, cache)
+    onnx_path, pt_path = output_dir / f"{model.name}.onnx", output_dir / f"{model.name}.pt"
+    if not force and is_up_to_date(onnx_path, pt_path, artefact.sha256, net_size, flip):
+        return FetchResult(onnx_path, pt_path, artefact.sha256, artefact.origin, exported=False)
+    (cache / "work").mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix=f"{model.name}-", dir=cache / "work") as work:
+        prefix = locate_checkpoint(unpack(artefact, Path(work)), artefact.origin)
+        with atomic_path(pt_path, suffix=".pt") as pt_tmp:
+            write_imported_checkpoint(
+                prefix,
+                pt_tmp,
+                dataset="kitti",
+                trained_on=model.title,
+                source=f"mrm-weights {model.name} from {artefact.origin}",
+                train_config={
+                    "baseline_m": model.baseline_m,
+                    "focal_ratio": model.focal_ratio,
+                    "source_sha256": artefact.sha256,
+                },
+            )
+            report = export_model(
+                onnx_path,
+                checkpoint=pt_tmp,
+                net_size=net_size,
+                flip=flip,
+                verify_images=verify_images,
+                extra_metadata={"mrm.source_sha256": artefact.sha256},
+            )
+    return FetchResult(onnx_path, pt_path, artefact.sha256, artefact.origin, exported=True, report=report)
