@@ -224,6 +224,14 @@ def build_metadata(
     }
 
 
+def _checked_extra_metadata(extra: Mapping[str, str], built: Mapping[str, str]) -> dict[str, str]:
+    """A copy of `extra`; ExportError for a key outside `mrm.*` or one that `built` already has."""
+    for key in extra:
+        if not key.startswith("mrm.") or key in built:
+            raise ExportError(f"extra metadata key {key!r} must be a new mrm.* key")
+    return dict(extra)
+
+
 def export_onnx(graph: DisparityGraph, path: Path, opset: int) -> None:
     """Trace `graph` to `path` with the TorchScript exporter (input/output names, `DYNAMIC_AXES`)."""
     example = torch.zeros(1, 375, 1242, 3, dtype=torch.uint8)
@@ -451,6 +459,7 @@ def export_model(
     opset: int = DEFAULT_OPSET,
     seed: int = 0,
     verify_images: Sequence[Path] | None = None,
+    extra_metadata: Mapping[str, str] | None = None,
 ) -> ExportReport:
     """Export, check and verify; the model appears at `output` only if everything passed.
 
@@ -458,6 +467,8 @@ def export_model(
     Verification: onnxruntime (CPU EP, and the OpenVINO EP when it is installed) against the PyTorch module on
     `verify_images` (each at its own size) or, by default, `default_verification_images` (three sizes);
     every case must have max |diff| <= ABS_TOL_PX and max |diff| / max |disparity| <= REL_TOL.
+    `extra_metadata` adds `mrm.*` keys of the caller's (e.g. `mrm.source_sha256`, the archive the weights came
+    from); it may not replace a key the export writes itself.
     Raises `CheckpointError` (bad checkpoint), `VerificationError` (mismatch, with the figures) or `ExportError`.
     """
     output = Path(output)
@@ -473,6 +484,7 @@ def export_model(
     images = _verification_images(verify_images)
     graph = DisparityGraph(network, net_size, flip).eval()
     metadata = build_metadata(source, net_size, flip, opset)
+    metadata.update(_checked_extra_metadata(extra_metadata or {}, metadata))
     with atomic_path(output, suffix=".tmp.onnx") as tmp:
         log.info("[2/4] exporting with %s, opset %d, net size %dx%d", EXPORTER, opset, *net_size)
         export_onnx(graph, tmp, opset)
