@@ -20,6 +20,7 @@ from service.errors import ModelLoadError
 from service.handlers import install_exception_handlers
 from service.inference import InferenceLimiter
 from service.metrics import MetricsMiddleware, ServiceMetrics
+from service.request_id import RequestIdMiddleware
 from service.session import DepthSession, SessionConfig, load_session
 from service.settings import Settings
 from service.upload import BodySizeLimitMiddleware
@@ -92,4 +93,5 @@ def create_app(
     # Added last = outermost: metrics see every answer, including the body limit's early 413.
     app.add_middleware(BodySizeLimitMiddleware, max_bytes=settings.max_upload_bytes)
     app.add_middleware(MetricsMiddleware, metrics=metrics, static_paths=frozenset(app.openapi()["paths"]))
+    app.add_middleware(RequestIdMiddleware)
     return app

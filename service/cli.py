@@ -18,6 +18,7 @@ from pydantic import ValidationError
 
 from model.cli_common import OneLineArgumentParser, fail, setup_logging
 from service.app import create_app
+from service.logs import configure_logging
 from service.settings import Settings
 
 PROG = "mrm-serve"
@@ -86,6 +87,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         fail(PROG, f"bad settings: {_one_line(exc)}", exit_code=2)
     setup_logging(verbose=settings.log_level == "debug")
     logging.getLogger().setLevel(settings.log_level.upper())
+    configure_logging(settings.log_format)
     server = uvicorn.Server(
         uvicorn.Config(
             create_app(settings),

@@ -14,6 +14,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 Provider = Literal["auto", "cpu", "openvino"]
 Precision = Literal["auto", "bf16", "f32"]
+LogFormat = Literal["text", "json"]
 
 MIB = 1024 * 1024
 
@@ -60,3 +61,6 @@ class Settings(BaseSettings):
         float, Field(gt=0, description="on SIGTERM, how long in-flight requests may take to finish, s")
     ] = 30.0
     log_level: Literal["debug", "info", "warning", "error"] = "info"
+    log_format: Annotated[
+        LogFormat, Field(description="text lines, or json: one JSON object per line (with request_id)")
+    ] = "text"
