@@ -14,7 +14,7 @@ from contextlib import asynccontextmanager, suppress
 
 from fastapi import FastAPI
 
-from service import routes_depth, routes_model, routes_ops
+from service import routes_depth, routes_model, routes_ops, routes_v2
 from service.deps import ServiceState
 from service.errors import ModelLoadError
 from service.handlers import install_exception_handlers
@@ -90,8 +90,10 @@ def create_app(
     app.include_router(routes_depth.router)
     app.include_router(routes_model.router)
     app.include_router(routes_ops.router)
+    app.include_router(routes_v2.router)
     # Added last = outermost: metrics see every answer, including the body limit's early 413.
     app.add_middleware(BodySizeLimitMiddleware, max_bytes=settings.max_upload_bytes)
     app.add_middleware(MetricsMiddleware, metrics=metrics, static_paths=frozenset(app.openapi()["paths"]))
     app.add_middleware(RequestIdMiddleware)
+    app.add_middleware(routes_v2.V2ErrorBodyMiddleware)
     return app

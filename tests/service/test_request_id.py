@@ -59,13 +59,16 @@ def test_an_unhandled_error_answers_500_with_the_id_and_logs_it(app: FastAPI, re
     assert errors and all(r.request_id == "bug-7" for r in errors), [r.getMessage() for r in records.records]
 
 
-def test_every_answer_carries_an_id(app: FastAPI) -> None:
+def test_every_answer_carries_an_id_and_v2_errors_keep_their_shape(app: FastAPI) -> None:
     with TestClient(app) as client:
-        answers = [client.get("/healthz"), client.get("/readyz"), client.get("/nowhere")]
+        answers = [client.get("/healthz"), client.get("/readyz"), client.get("/v2/health/ready")]
+        answers.append(client.post("/v2/models/monoresmatch/infer", content=b"{}"))
         answers.append(client.post("/v1/depth", content=b"x" * (Settings().max_upload_bytes + 1)))
-    assert [a.status_code for a in answers] == [200, 503, 404, 413]
+    assert [a.status_code for a in answers] == [200, 503, 503, 503, 413]
     ids = [a.headers["x-request-id"] for a in answers]
     assert len(set(ids)) == len(ids) and all(len(i) == 32 for i in ids)
+    assert "not loaded" in answers[2].json()["error"] and set(answers[3].json()) == {"error"}
+    assert set(answers[4].json()) == {"detail"}  # /v1 keeps its own error shape
 
 
 @pytest.mark.parametrize(
