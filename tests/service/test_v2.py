@@ -290,3 +290,18 @@ def test_request_ids_are_echoed_or_generated_and_in_the_json_access_log(v2_serve
     ).items()
     assert any(line["request_id"] == generated.headers["x-request-id"] for line in access)
     assert all(set(line) >= {"time", "level", "logger", "message", "request_id"} for line in lines)
+
+
+def test_the_openapi_at_docs_documents_v2(v2_server: ServerProcess) -> None:
+    spec = httpx.get(f"{v2_server.base_url}/openapi.json").json()
+    assert {"/v2", "/v2/health/ready", "/v2/models/{model_name}", "/v2/models/{model_name}/infer"} <= set(
+        spec["paths"]
+    )
+    infer = spec["paths"]["/v2/models/{model_name}/infer"]["post"]
+    body = infer["requestBody"]["content"]
+    assert set(body) == {"application/json", "application/octet-stream"}
+    request_schema = body["application/json"]["schema"]
+    assert {"id", "parameters", "inputs", "outputs"} <= set(request_schema["properties"])
+    assert "$ref" not in json.dumps(request_schema)  # inlined: it resolves inside the document
+    assert {"400", "404", "413", "503", "504"} <= set(infer["responses"])
+    assert httpx.get(f"{v2_server.base_url}/docs").status_code == 200
