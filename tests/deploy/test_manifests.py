@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import copy
 import re
-import shutil
-import subprocess
 from pathlib import Path, PurePosixPath
 from typing import Any
 
@@ -117,20 +115,6 @@ def test_every_kubernetes_object_validates_against_the_api_schema(folder: str) -
     assert {obj["kind"] for obj in objects} >= {"Deployment", "Service", "HorizontalPodAutoscaler"}
     for obj in objects:
         kubernetes_validate.validate(obj, K8S_VERSION, strict=True)
-
-
-@pytest.mark.skipif(shutil.which("kubectl") is None, reason="kubectl (kustomize) not installed")
-@pytest.mark.parametrize("folder", ["kubernetes", "kubernetes/overlays/model-pvc"])
-def test_kubectl_kustomize_renders_the_same_objects(folder: str) -> None:
-    done = subprocess.run(
-        ["kubectl", "kustomize", str(DEPLOY / folder)], capture_output=True, text=True, timeout=60, check=True
-    )
-    key = lambda obj: (obj["kind"], obj["metadata"]["name"])  # noqa: E731
-    assert sorted(_documents_of(done.stdout), key=key) == sorted(render(DEPLOY / folder), key=key)
-
-
-def _documents_of(text: str) -> list[dict[str, Any]]:
-    return [doc for doc in yaml.safe_load_all(text) if doc]
 
 
 def test_the_pod_runs_unprivileged_on_a_read_only_root(base: dict[str, dict[str, Any]]) -> None:

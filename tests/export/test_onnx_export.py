@@ -151,8 +151,8 @@ def test_odd_sizes_and_batches_keep_their_shapes(session) -> None:
 
 
 def test_openvino_agrees_with_the_cpu_provider(trained_export, session) -> None:
-    if "OpenVINOExecutionProvider" not in ort.get_available_providers():
-        pytest.skip("onnxruntime-openvino not installed")
+    # the export extra installs onnxruntime-openvino on linux x86_64: it must be there
+    assert "OpenVINOExecutionProvider" in ort.get_available_providers()
     openvino = onnx_export.make_session(trained_export[0].output, "OpenVINOExecutionProvider")
     image = cv2.resize(read_rgb(KITTI_LEFT), (333, 97))[None]
     reference = run(session, image)

@@ -75,12 +75,8 @@ def references(fp32_model: Path) -> list[tuple[np.ndarray, np.ndarray]]:
 
 def errors_on(model: Path, provider: str, hint: str | None, references: list) -> list[float]:
     """Mean relative error of each evaluation image on (provider, OpenVINO precision hint)."""
-    if provider not in bench_providers():
-        pytest.skip(f"{provider} is not available in this onnxruntime build")
-    try:
-        session = bench.make_session(model, provider, hint, THREADS)
-    except Exception as exc:  # the EP's own load failure: not what this test measures
-        pytest.skip(f"{provider} failed to load the model: {bench.one_line(exc)}")
+    assert provider in bench_providers(), f"{provider} is not available in this onnxruntime build"
+    session = bench.make_session(model, provider, hint, THREADS)
     errors = []
     for image, ref in references:
         (disp,) = session.run([bench.OUTPUT_NAME], {bench.INPUT_NAME: image[None]})

@@ -381,7 +381,7 @@ def _tf_reference(prefix: Path, rgb: np.ndarray) -> np.ndarray:
     """The TF graph (tests/model/tf_import) on the checkpoint's own tensors, on [I, fliplr(I)], blended as the
     reference's `post_process_disparity`: what the ONNX must give for `rgb` at the network size."""
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-    tf = pytest.importorskip("tensorflow")
+    import tensorflow as tf
     reader = tf.train.load_checkpoint(str(prefix))
     tensors = {name: reader.get_tensor(name) for name in expected_variables()}
     x = rgb.astype(np.float32) / 255.0
