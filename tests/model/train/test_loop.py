@@ -1,4 +1,4 @@
-"""`mrm-train` on the real KITTI 2015 pair with OpenCV SGBM proxies (spec §6), on CPU at a small crop.
+"""`mrm-train`'s loop on the real KITTI 2015 pair with OpenCV SGBM proxies (spec §6), on CPU at a small crop.
 
 The slow tests train the full network for a few dozen steps: the loss falls, `--resume` continues exactly
 (same losses as an uninterrupted run, every step once in log.csv), a diverging or non-finite run stops with
@@ -7,7 +7,6 @@ a one-line message and keeps its last good checkpoint, and an interrupt saves a 
 
 from __future__ import annotations
 
-import csv
 import multiprocessing
 import os
 import shutil
@@ -17,98 +16,25 @@ import time
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import pytest
 import torch
-from PIL import Image
 
 import model.train.loop as train_module
-import model.train.plot_log as plot_log
 from model.checkpoint import load_checkpoint, read_checkpoint
-from model.train.loop import (
-    LOG_COLUMNS,
-    LOSS_COLUMNS,
-    StepLog,
-    TrainConfig,
-    find_checkpoint,
-    learning_rate,
-    main,
+from model.train.cli import main
+from model.train.config import TrainConfig
+from model.train.loop import learning_rate
+from model.train.run_dir import LOG_COLUMNS
+from tests.model.train.conftest import (
+    PAIR,
+    SMALL,
+    TINY,
+    args_for,
+    checkpoint_steps,
+    one_line,
+    read_log,
 )
-from tests.conftest import DATA
-
-KITTI = DATA / "kitti2015_stereo_sample" / "training"
-PAIR = ("image_2/000046_10.png", "image_3/000046_10.png")
-# A 64x320 frame and 64x256 crops: every crop spans the full height, so the per-step loss varies little with
-# the crop position and its fall is visible within a few dozen steps of the paper's lr.
-SMALL = ["--frame-height", "64", "--frame-width", "320", "--crop-height", "64", "--crop-width", "256"]
-
-
-def sgbm_disparity_px(left_bgr: np.ndarray, right_bgr: np.ndarray) -> np.ndarray:
-    """MRM issue #9's cheap proxy: SGBM(0, 192, 1), /16, filterSpeckles(0, 1000, 16); invalid -> 0."""
-    matcher = cv2.StereoSGBM.create(0, 192, 1)
-    grey = [cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) for img in (left_bgr, right_bgr)]
-    disp16 = matcher.compute(*grey)
-    cv2.filterSpeckles(disp16, 0, 1000, 16)
-    disp_px = disp16.astype(np.float32) / 16.0
-    disp_px[disp_px <= 0] = 0
-    return disp_px
-
-
-def imread(path: Path, flags: int) -> np.ndarray:
-    image = cv2.imread(str(path), flags)
-    assert image is not None, path
-    return np.asarray(image)
-
-
-@pytest.fixture(scope="module")
-def proxies(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Left and right SGBM proxies of the pair (the right one on the flipped, swapped pair) and a list."""
-    root = tmp_path_factory.mktemp("proxies")
-    left, right = (imread(KITTI / p, cv2.IMREAD_COLOR) for p in PAIR)
-    disp_left = sgbm_disparity_px(left, right)
-    disp_right = sgbm_disparity_px(right[:, ::-1].copy(), left[:, ::-1].copy())[:, ::-1]
-    for name, disp_px in (("left.png", disp_left), ("right.png", disp_right)):
-        cv2.imwrite(str(root / name), np.round(disp_px * 256).astype(np.uint16))
-    gt = imread(KITTI / "disp_occ_0/000046_10.png", cv2.IMREAD_UNCHANGED) / 256.0
-    both = (gt > 0) & (disp_left > 0)
-    assert np.mean(np.abs(gt[both] - disp_left[both]) < 3) > 0.95  # real, usable proxies
-    (root / "list.txt").write_text(f"{PAIR[0]} {PAIR[1]} left.png right.png\n")
-    return root
-
-
-def args_for(proxies: Path, out: Path, *extra: str) -> list[str]:
-    return [
-        "--filenames",
-        str(proxies / "list.txt"),
-        "--data-root",
-        str(KITTI),
-        "--proxy-root",
-        str(proxies),
-        "--output-dir",
-        str(out),
-        "--workers",
-        "0",
-        *extra,
-    ]
-
-
-def read_log(run: Path) -> list[dict[str, float]]:
-    with (run / "log.csv").open(newline="") as f:
-        reader = csv.DictReader(f)
-        assert tuple(reader.fieldnames or ()) == LOG_COLUMNS
-        return [{k: float(v) for k, v in row.items()} for row in reader]
-
-
-def checkpoint_steps(run: Path) -> list[int]:
-    return sorted(int(p.stem.split("_")[1]) for p in (run / "checkpoints").glob("step_*.pt"))
-
-
-def one_line(err: str) -> str:
-    lines = [line for line in err.strip().splitlines() if "mrm-train: error:" in line]
-    assert len(lines) == 1, err
-    return lines[0]
-
 
 # ---------------------------------------------------------------------------------------------------------
 # fast
@@ -126,82 +52,6 @@ def test_learning_rate_follows_the_reference_loop() -> None:
             lr /= 2
     assert [learning_rate(config, i) for i in range(9)] == expected
     assert expected[3:7] == [1e-4, 5e-5, 5e-5, 2.5e-5]
-
-
-def test_step_log_drops_rows_after_the_checkpoint(tmp_path: Path) -> None:
-    """Rows written after the last checkpoint (and a row cut by a kill) go; earlier rows stay, once."""
-    path = tmp_path / "log.csv"
-    rows = [",".join([str(s), *["1.5"] * (len(LOG_COLUMNS) - 1)]) for s in range(1, 6)]
-    path.write_text("\n".join([",".join(LOG_COLUMNS), *rows, "6,2.0,1."]) + "\n")
-    log = StepLog(path, start_step=3)
-    log.write(4, dict.fromkeys(("total", *LOSS_COLUMNS), 0.25), 1e-4, 2.0)
-    log.close()
-    steps = [int(r["step"]) for r in read_log(tmp_path)]
-    assert steps == [1, 2, 3, 4] and read_log(tmp_path)[-1]["loss"] == 0.25
-
-
-def test_resume_picks_the_newest_checkpoint(tmp_path: Path) -> None:
-    folder = tmp_path / "run" / "checkpoints"
-    folder.mkdir(parents=True)
-    for name in ("step_0000002.pt", "step_0000010.pt", "step_0000009.pt", "notes.pt"):
-        (folder / name).write_bytes(b"")
-    assert find_checkpoint(tmp_path / "run") == folder / "step_0000010.pt"
-    assert find_checkpoint(folder) == folder / "step_0000010.pt"
-    assert find_checkpoint(folder / "step_0000002.pt") == folder / "step_0000002.pt"
-
-
-def test_plot_log_draws_a_log(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    log = StepLog(tmp_path / "log.csv", start_step=0)
-    for step in range(1, 31):
-        log.write(step, dict.fromkeys(("total", *LOSS_COLUMNS), 100.0 / step), 1e-4, 1.0)
-    log.close()
-    assert plot_log.main([str(tmp_path / "log.csv"), str(tmp_path / "curve.png")]) == 0
-    with Image.open(tmp_path / "curve.png") as image:
-        assert image.format == "PNG" and image.width > 400
-    values = np.arange(1.0, 11.0)
-    expected = [np.mean(values[max(0, i - 2) : i + 1]) for i in range(10)]
-    np.testing.assert_allclose(plot_log.running_mean(values, 3), expected)
-    assert plot_log.main([str(tmp_path / "none.csv"), str(tmp_path / "x.png")]) == 1
-    assert "cannot read" in capsys.readouterr().err
-
-
-@pytest.mark.parametrize(
-    ("extra", "message"),
-    [
-        (["--crop-height", "100"], "--crop-height must be a multiple of 64, got 100"),
-        (["--crop-width", "1344"], "does not fit in the frame"),
-        (["--lr-halve-at", "10,x"], "expected comma-separated integers"),
-        (["--lr", "-1"], "--lr must be a positive number"),
-        (["--steps", "0"], "--steps must be positive"),
-        (["--dataset", "nyu"], "invalid choice: 'nyu'"),
-        (["--resume", "/nonexistent/run"], "no such file or directory: /nonexistent/run"),
-        (["--init-checkpoint", "x.pt", "--resume", "y"], "exclude each other"),
-        (["--device", "tpu"], "unknown device"),
-    ],
-)
-def test_bad_arguments_give_one_line_errors(
-    proxies: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str], message: str
-) -> None:
-    with pytest.raises(SystemExit) as exit_info:
-        status = main(args_for(proxies, tmp_path / "run", *extra))
-        raise SystemExit(status)
-    assert exit_info.value.code == 2
-    assert message in one_line(capsys.readouterr().err)
-    assert not (tmp_path / "run" / "log.csv").exists()
-
-
-def test_missing_arguments_and_files(
-    proxies: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    with pytest.raises(SystemExit) as exit_info:
-        main(["--filenames", str(proxies / "list.txt")])
-    assert exit_info.value.code == 2
-    assert "required without --resume: --data-root, --proxy-root, --output-dir" in one_line(
-        capsys.readouterr().err
-    )
-    with pytest.raises(SystemExit):
-        main(args_for(proxies, tmp_path / "run", "--filenames", str(tmp_path / "none.txt")))
-    assert f"--filenames: no such file: {tmp_path / 'none.txt'}" in one_line(capsys.readouterr().err)
 
 
 def test_data_errors_name_the_file_and_line(
@@ -309,9 +159,8 @@ def test_diverging_run_stops_and_keeps_last_good_checkpoint(
 ) -> None:
     """lr 1e30: after one Adam step every weight is ~1e30, the next forward overflows."""
     run = tmp_path / "run"
-    tiny = ["--frame-height", "128", "--frame-width", "384", "--crop-height", "64", "--crop-width", "64"]
     argv = args_for(
-        proxies, run, *tiny, "--batch-size", "1", "--steps", "5", "--save-every", "1", "--lr", "1e30"
+        proxies, run, *TINY, "--batch-size", "1", "--steps", "5", "--save-every", "1", "--lr", "1e30"
     )
     status = main(argv)
     line = one_line(capsys.readouterr().err)
@@ -341,8 +190,7 @@ def test_non_finite_loss_stops_without_applying_the_step(
 
     monkeypatch.setattr(train_module, "MonoResMatchLoss", NaNAtThirdCall)
     run = tmp_path / "run"
-    tiny = ["--frame-height", "128", "--frame-width", "384", "--crop-height", "64", "--crop-width", "64"]
-    status = main(args_for(proxies, run, *tiny, "--batch-size", "1", "--steps", "5", "--save-every", "1"))
+    status = main(args_for(proxies, run, *TINY, "--batch-size", "1", "--steps", "5", "--save-every", "1"))
     line = one_line(capsys.readouterr().err)
     assert status == 1
     assert "non-finite loss at step 3 (total=nan, proxy=nan)" in line
@@ -355,8 +203,7 @@ def test_interrupt_saves_a_checkpoint_and_resume_continues(proxies: Path, tmp_pa
     """Ctrl-C (SIGINT) after two logged steps: the step in progress completes, is saved, exit 130; --resume
     DIR continues; log.csv has every step once. A loader worker runs, and must not die of the signal."""
     run = tmp_path / "run"
-    tiny = ["--frame-height", "128", "--frame-width", "384", "--crop-height", "64", "--crop-width", "64"]
-    argv = args_for(proxies, run, *tiny, "--batch-size", "1", "--steps", "1000", "--save-every", "500")
+    argv = args_for(proxies, run, *TINY, "--batch-size", "1", "--steps", "1000", "--save-every", "500")
     argv[argv.index("--workers") + 1] = "1"
 
     def interrupt_after_two_rows() -> None:
