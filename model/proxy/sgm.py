@@ -204,6 +204,24 @@ def _parabola(bi: np.int64, c_minus: np.int32, c_best: np.int32, c_plus: np.int3
     return np.float32(bi + (c_minus - c_plus) / (2.0 * den))
 
 
+@njit(cache=True)
+def _decide_right_row(tot: np.ndarray, rkey: np.ndarray, y: int, disp_r: np.ndarray) -> None:
+    """Phase 1, after a row's left decisions: the right WTA + sub-pixel disparities of row ``y`` from the
+    keys gathered along the diagonals (``rkey`` is indexed by reversed right column)."""
+    width, nd = tot.shape
+    for xr in range(width):
+        bi = np.int64(rkey[width - 1 - xr] & np.uint32(0xFFFF))
+        if 0 < bi < min(nd, width - xr) - 1:
+            disp_r[y, xr] = _parabola(
+                bi,
+                np.int32(tot[xr + bi - 1, bi - 1]),
+                np.int32(tot[xr + bi, bi]),
+                np.int32(tot[xr + bi + 1, bi + 1]),
+            )
+        else:
+            disp_r[y, xr] = np.float32(bi)
+
+
 @njit(cache=True, nogil=True)
 def _sweep(
     task: int,
@@ -288,17 +306,7 @@ def _sweep(
             else:
                 disp_l[y, x] = np.float32(bi)
         if phase == 1:
-            for xr in range(width):
-                bi = np.int64(rkey[width - 1 - xr] & np.uint32(0xFFFF))
-                if 0 < bi < min(nd, width - xr) - 1:
-                    disp_r[y, xr] = _parabola(
-                        bi,
-                        np.int32(tot[xr + bi - 1, bi - 1]),
-                        np.int32(tot[xr + bi, bi]),
-                        np.int32(tot[xr + bi + 1, bi + 1]),
-                    )
-                else:
-                    disp_r[y, xr] = np.float32(bi)
+            _decide_right_row(tot, rkey, y, disp_r)
 
 
 @njit(cache=True, nogil=True)
