@@ -10,6 +10,7 @@ Every TF weight maps to torch by `permute(3, 2, 0, 1)` (Conv2d and ConvTranspose
 from __future__ import annotations
 
 import re
+from collections.abc import Iterable, Sequence
 
 _STAGES = {"stem": "Stem_Block", "initial": "Disparity_Estimation", "refinement": "Disparity_Refinement"}
 _DECONV_LAYERS = re.compile(r"^(up_conv1|up_conv2|upconv\d|updisp\d|r_upconv\d|upres\d)$")
@@ -36,6 +37,25 @@ def tf_variable_name(torch_key: str) -> str:
     if _DECONV_LAYERS.match(layer):
         suffix += "_transpose"
     return f"monoResMatch/{_STAGES[stage]}/{_tf_layer(layer)}/{suffix}"
+
+
+def tf_shape(torch_shape: Sequence[int]) -> tuple[int, ...]:
+    """TF layout of a parameter shape: kernels undo `TF_TO_TORCH_PERMUTATION`, biases are unchanged."""
+    if len(torch_shape) != len(TF_TO_TORCH_PERMUTATION):
+        return tuple(torch_shape)
+    shape = [0] * len(torch_shape)
+    for torch_axis, tf_axis in enumerate(TF_TO_TORCH_PERMUTATION):
+        shape[tf_axis] = torch_shape[torch_axis]
+    return tuple(shape)
+
+
+def tf_variable_rows(torch_shapes: Iterable[tuple[str, Sequence[int]]]) -> list[tuple[str, tuple[int, ...]]]:
+    """(TF name, TF shape) for (torch key, torch shape) pairs, in the given order.
+
+    Fed a network's `state_dict()` in order, this is the table of tf_checkpoint_variables.md row by row: our
+    parameters are declared in the order the reference creates its variables.
+    """
+    return [(tf_variable_name(key), tf_shape(shape)) for key, shape in torch_shapes]
 
 
 def read_variable_table(markdown: str) -> list[tuple[str, tuple[int, ...]]]:

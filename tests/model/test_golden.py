@@ -1,7 +1,7 @@
 """The network against the authors' own TF forward pass (tests/data/golden, case A, 128x256).
 
-Weights follow the golden README's recipe exactly; thresholds are the README's recommended pass thresholds
-(>= 10x over float32 noise, far below what a wrong padding, sampler or ReLU gives).
+Weights follow the golden README's recipe exactly (`benchmarks.recipe`); thresholds are the README's recommended
+pass thresholds (>= 10x over float32 noise, far below what a wrong padding, sampler or ReLU gives).
 """
 
 from __future__ import annotations
@@ -12,55 +12,19 @@ import numpy as np
 import pytest
 import torch
 
-from model import build_model
-from model.checkpoint import save_checkpoint
+from benchmarks.recipe import load_recipe, recipe_weights, write_recipe_checkpoint
+from model import build_model, load_checkpoint
 from model.layers import correlation_1d
-from model.network import ModelConfig, MonoResMatch
+from model.network import MonoResMatch
 from model.stem import StemFeatures
-from model.tf_import.names import TF_TO_TORCH_PERMUTATION, read_variable_table, tf_variable_name
 from tests.conftest import GOLDEN as GOLDEN_DIR
 
 GOLDEN = GOLDEN_DIR / "case_a_128x256.npz"
-HEADS = {f"disp{k}_loss{k}" for k in range(7)} | {"r_res0", "r_res1", "r_res2"}
 DISP_TOL = 2e-4
 FEATURE_TOL = 1e-4
 WARPED_TOL = 1e-3
 #: our warp fed the golden inputs (8.7e-6 measured); see test_refinement_intermediates_match
 WARP_EXACT_TOL = 2e-5
-
-
-def recipe_weights(seed: int, head_bias: float) -> dict[str, np.ndarray]:
-    table = read_variable_table((GOLDEN_DIR / "tf_checkpoint_variables.md").read_text())
-    out: dict[str, np.ndarray] = {}
-    for i, (name, shape) in enumerate(table):
-        rng = np.random.default_rng(seed + i)
-        layer, kind = name.split("/")[-2:]
-        if len(shape) == 4:
-            fan_in = shape[0] * shape[1] * (shape[2] if kind == "weights" else shape[3])
-            out[name] = (rng.standard_normal(shape) * np.sqrt(2.0 / fan_in)).astype(np.float32)
-        elif kind == "biases" and layer in HEADS:
-            out[name] = np.full(shape, head_bias, dtype=np.float32)
-        else:
-            out[name] = (0.01 * rng.standard_normal(shape)).astype(np.float32)
-    return out
-
-
-def load_recipe(net: MonoResMatch, head_bias: float) -> None:
-    weights = recipe_weights(1000, head_bias)
-    state = {}
-    for key, value in net.state_dict().items():
-        tf_value = torch.from_numpy(weights[tf_variable_name(key)])
-        state[key] = tf_value.permute(*TF_TO_TORCH_PERMUTATION) if tf_value.ndim == 4 else tf_value
-        assert state[key].shape == value.shape, key
-    net.load_state_dict(state)
-
-
-def write_recipe_checkpoint(path: Path) -> None:
-    """An UNTRAINED checkpoint of the recipe network (SEED = 1000, head bias 4 px: disparities of several px),
-    for benchmarks and reduced-precision checks (`scripts/recipe_checkpoint.py`)."""
-    network = build_model().eval()
-    load_recipe(network, head_bias=4.0)
-    save_checkpoint(path, network, ModelConfig(), trained=False, source="golden recipe, SEED=1000")
 
 
 def nchw(a: np.ndarray) -> torch.Tensor:
@@ -138,3 +102,13 @@ def test_head_relu_with_zero_head_bias(golden: dict[str, np.ndarray]) -> None:
         assert max_diff(out.initial[s], golden[f"headbias0_disp{s}"]) <= DISP_TOL, f"disp{s}"
     for s in range(3):
         assert max_diff(out.refined[s], golden[f"headbias0_r_res{s}"]) <= DISP_TOL, f"r_res{s}"
+
+
+def test_recipe_checkpoint_reproduces_tf_graph(tmp_path: Path, golden: dict[str, np.ndarray]) -> None:
+    """The checkpoint that `python -m benchmarks.recipe` writes is the recipe network, rebuilt from the file."""
+    write_recipe_checkpoint(tmp_path / "recipe.pt")
+    model = load_checkpoint(tmp_path / "recipe.pt")
+    with torch.no_grad():
+        out = model(nchw(golden["input"]))
+    for s in range(3):
+        assert max_diff(out.refined[s], golden[f"r_res{s}"]) <= DISP_TOL, f"r_res{s}"

@@ -29,6 +29,7 @@ import numpy as np
 import pytest
 import torch
 
+from benchmarks.recipe import HEADS, recipe_weights
 from model.checkpoint import CheckpointError, check_state_dict, model_config_from, read_checkpoint
 from model.layers import ConvReLU, DeconvReLU, correlation_1d
 from model.network import MonoResMatch, build_model
@@ -37,7 +38,6 @@ from model.tf_import import importer as tf_import
 from model.tf_import.names import read_variable_table
 from tests.conftest import GOLDEN as GOLDEN_DIR
 from tests.conftest import REPO
-from tests.model.test_golden import HEADS, recipe_weights
 
 needs_tf = pytest.mark.skipif(
     importlib.util.find_spec("tensorflow") is None,
@@ -126,7 +126,7 @@ def tf_dirs(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Path
     root = tmp_path_factory.mktemp("tf_ckpt")
     dirs = {v: root / v for v in ("full", "missing", "extra", "misshaped")}
     jobs = [{"dir": str(d), "variant": v, "adam": v == "full"} for v, d in dirs.items()]
-    code = "import sys; from tests.model.test_tf_import import write_tf1_checkpoints as w; w(sys.argv[1])"
+    code = "import sys; from tests.model.tf_import.test_importer import write_tf1_checkpoints as w; w(sys.argv[1])"
     python_path = os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))
     env = {**os.environ, "TF_CPP_MIN_LOG_LEVEL": "2", "PYTHONPATH": python_path}
     writer = subprocess.Popen(
