@@ -1,6 +1,6 @@
 """CPU forward benchmark of the torch network: `python -m benchmarks.forward` prints a markdown table.
 
-Batch 1 at 384x1280 (KITTI test resolution) by default. Each configuration gets `warmup` untimed passes
+Batch 1 at `model.sizes.DEFAULT_NET_SIZE` (384x1280, the KITTI test resolution) by default. Each configuration gets `warmup` untimed passes
 (oneDNN builds its primitives on the first call), then `runs` timed passes under `torch.no_grad()`; the table
 reports the median and the minimum. The FLOP count comes from `torch.utils.flop_counter.FlopCounterMode` on
 the meta device (convolutions and transposed convolutions, 1 multiply-add = 2 FLOP; the correlation, warps
@@ -35,7 +35,8 @@ from torch.utils.flop_counter import FlopCounterMode
 from tqdm import tqdm
 
 from model.cli_common import OneLineArgumentParser
-from model.network import SIZE_MULTIPLE, MonoResMatch, build_model
+from model.network import MonoResMatch, build_model
+from model.sizes import DEFAULT_NET_SIZE, SIZE_MULTIPLE
 
 PROG = "python -m benchmarks.forward"
 
@@ -110,7 +111,11 @@ def _time_config(
 
 
 def run_forward_benchmark(
-    height: int = 384, width: int = 1280, runs: int = 5, threads: int | None = None, warmup: int = 1
+    height: int = DEFAULT_NET_SIZE[0],
+    width: int = DEFAULT_NET_SIZE[1],
+    runs: int = 5,
+    threads: int | None = None,
+    warmup: int = 1,
 ) -> list[BenchRow]:
     """Time the default network (random Xavier init, fixed seed) on a fixed random image; rows as above.
 
@@ -190,8 +195,12 @@ def format_table(rows: Sequence[BenchRow], height: int, width: int, runs: int) -
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = OneLineArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0] if __doc__ else None)
-    parser.add_argument("--height", type=int, default=384, help="input height, multiple of 64 (default 384)")
-    parser.add_argument("--width", type=int, default=1280, help="input width, multiple of 64 (default 1280)")
+    height, width = DEFAULT_NET_SIZE
+    multiple = f"multiple of {SIZE_MULTIPLE}"
+    parser.add_argument(
+        "--height", type=int, default=height, help=f"input height, {multiple} (default {height})"
+    )
+    parser.add_argument("--width", type=int, default=width, help=f"input width, {multiple} (default {width})")
     parser.add_argument("--runs", type=int, default=5, help="timed passes per configuration (default 5)")
     parser.add_argument("--warmup", type=int, default=1, help="untimed passes per configuration (default 1)")
     parser.add_argument("--threads", type=int, default=None, help="intra-op threads (default: torch's)")

@@ -50,6 +50,7 @@ from typing import Any
 
 import numpy as np
 
+from model.atomic import write_bytes_atomic
 from model.cli_common import CliError, OneLineArgumentParser
 
 PROG = "mrm-bench"
@@ -784,7 +785,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.stderr.write(f"{PROG}: error: {exc}\n")
         return exc.exit_code
     if args.json_out is not None:
-        args.json_out.write_text(json.dumps(report.to_dict(), indent=2) + "\n", encoding="utf-8")
+        write_bytes_atomic(args.json_out, (json.dumps(report.to_dict(), indent=2) + "\n").encode("utf-8"))
     if args.json:
         sys.stdout.write(json.dumps(report.to_dict(), indent=2) + "\n")
     else:

@@ -9,20 +9,19 @@ A checkpoint is a `torch.save`d dict:
 - optional: `optimizer` (state_dict), `rng` (RNG states), `train_config` (dict), `source` (free text,
   e.g. "tf-import:model-300000"), `trained` (bool; False for a seeded random initialisation)
 
-Writes are atomic (temporary file + rename), so an interrupted save never leaves a truncated checkpoint.
+Writes are atomic (`model.atomic.atomic_path`), so an interrupted save never leaves a truncated checkpoint.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
 
+from model.atomic import atomic_path
 from model.network import ModelConfig, MonoResMatch, build_model
 
 FORMAT = "monoresmatch-checkpoint"
@@ -45,19 +44,8 @@ def save_checkpoint(
         "step": int(step),
         **extra,
     }
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         torch.save(payload, tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; a checkpoint is an ordinary file
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def read_checkpoint(path: Path) -> dict[str, Any]:

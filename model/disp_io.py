@@ -8,11 +8,11 @@ belongs to (any rescaling is the data loader's business).
 from __future__ import annotations
 
 import os
-import tempfile
-from pathlib import Path
 
 import numpy as np
 from PIL import Image
+
+from model.atomic import atomic_path
 
 #: Fixed-point scale of disparity PNGs: value = disp_px · 256.
 DISP_SCALE = 256.0
@@ -42,21 +42,12 @@ def decode_disparity(fixed: np.ndarray) -> np.ndarray:
 def write_disparity_png(path: str | os.PathLike[str], disp_px: np.ndarray) -> None:
     """Write ``disp_px`` (``(H, W)``, px, 0 = invalid) as a 16-bit PNG, atomically.
 
-    The PNG is written to a temporary file in the destination folder and renamed over ``path``
-    (``os.replace``), so readers never see a partial file and an interrupted run leaves either the old
-    file or none. Parent folders are created. See ``encode_disparity`` for the value mapping.
+    Readers never see a partial file and an interrupted run leaves the old file or none
+    (``model.atomic.atomic_path``); parent folders are created. See ``encode_disparity`` for the values.
     """
     fixed = encode_disparity(disp_px)
-    dest = Path(path)
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            Image.fromarray(fixed).save(f, format="PNG")
-        os.replace(tmp_name, dest)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp:
+        Image.fromarray(fixed).save(tmp, format="PNG")
 
 
 def read_disparity_png(path: str | os.PathLike[str]) -> np.ndarray:

@@ -24,9 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import sys
-import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +34,7 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
+from model.atomic import write_bytes_atomic
 from model.cli_common import CliError, OneLineArgumentParser, fail, setup_logging
 from model.eval import kitti
 from model.eval.metrics import (
@@ -47,11 +46,11 @@ from model.eval.metrics import (
     evaluate_depth,
     mean_over_images,
 )
+from model.nearest import resize_nearest
+from model.sizes import DEFAULT_NET_SIZE, SIZE_MULTIPLE
 
 PROG = "mrm-evaluate"
 DATASETS = ("eigen", "kitti2015", "kitti-object")
-DEFAULT_NET_SIZE = (384, 1280)  # (height, width) of the reference's test-time resize
-_NET_SIZE_MULTIPLE = 64  # six stride-2 levels (spec §7)
 _IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg")
 
 log = logging.getLogger(__name__)
@@ -342,21 +341,6 @@ def read_rgb(path: Path) -> np.ndarray:
         raise CliError(f"cannot read image {path}: {exc}") from exc
 
 
-def nearest_indices(in_size: int, out_size: int) -> np.ndarray:
-    """Source indices of a nearest resize, as TF1 legacy and torch 'nearest' compute them in float32:
-    min(floor(dst · (in/out)), in - 1)."""
-    scale = np.float32(in_size) / np.float32(out_size)
-    idx = np.floor(np.arange(out_size, dtype=np.float32) * scale).astype(np.int64)
-    return np.minimum(idx, in_size - 1)
-
-
-def nearest_resize(image: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
-    """Nearest-neighbour resize of an (H, W, ...) array to `size_hw` (the reference's input resize, §6)."""
-    rows = nearest_indices(image.shape[0], size_hw[0])
-    cols = nearest_indices(image.shape[1], size_hw[1])
-    return image[rows[:, None], cols[None, :]]
-
-
 def disparity_to_original(disp_net_px: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """cv2 bilinear resize of a network-resolution disparity to (H, W) times W / net_width (spec §5), so the
     result is in pixels of the original image."""
@@ -368,10 +352,8 @@ def disparity_to_original(disp_net_px: np.ndarray, shape: tuple[int, int]) -> np
 
 
 def _check_net_size(size_hw: tuple[int, int]) -> tuple[int, int]:
-    if any(s <= 0 or s % _NET_SIZE_MULTIPLE for s in size_hw):
-        raise CliError(
-            f"network input size must be positive multiples of {_NET_SIZE_MULTIPLE}, got {size_hw}"
-        )
+    if any(s <= 0 or s % SIZE_MULTIPLE for s in size_hw):
+        raise CliError(f"network input size must be positive multiples of {SIZE_MULTIPLE}, got {size_hw}")
     return size_hw
 
 
@@ -414,7 +396,7 @@ class TorchPredictor:
 
     def __call__(self, frame: Frame, shape: tuple[int, int]) -> np.ndarray:
         torch = self._torch
-        rgb = nearest_resize(read_rgb(frame.image), self.net_size)  # (h, w, 3) uint8
+        rgb = resize_nearest(read_rgb(frame.image), self.net_size)  # (h, w, 3) uint8
         # TF convert_image_dtype: uint8 -> float32 times 1/255.
         x = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None].float() * (1.0 / 255.0)
         if self.flip_blend is not None:
@@ -464,7 +446,7 @@ class OnnxPredictor:
         rgb = read_rgb(frame.image)
         size = self.input_size or rgb.shape[:2]
         if size != rgb.shape[:2]:
-            rgb = nearest_resize(rgb, size)
+            rgb = resize_nearest(rgb, size)
         (disp,) = self.session.run(["disparity"], {"image": np.ascontiguousarray(rgb)[None]})
         disp_px = np.asarray(disp, dtype=np.float32)[0]  # (h, w), px of the graph's input
         if disp_px.shape != shape:
@@ -506,17 +488,8 @@ def format_table(metrics: dict[str, Any]) -> str:
 
 
 def write_json_atomic(path: Path, payload: dict[str, Any]) -> None:
-    """Write `payload` as JSON via a temporary file in the same folder and `os.replace`."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(payload, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write `payload` as indented JSON, atomically (`model.atomic.write_bytes_atomic`)."""
+    write_bytes_atomic(path, (json.dumps(payload, indent=2) + "\n").encode("utf-8"))
 
 
 # ---------------------------------------------------------------------------------------------------- CLI
@@ -554,10 +527,14 @@ def build_parser() -> argparse.ArgumentParser:
         help=".pt only: flip post-processing (an .onnx graph has its own)",
     )
     parser.add_argument(
-        "--height", type=int, help=".pt only: network input height (default: checkpoint's or 384)"
+        "--height",
+        type=int,
+        help=f".pt only: network input height (default: checkpoint's or {DEFAULT_NET_SIZE[0]})",
     )
     parser.add_argument(
-        "--width", type=int, help=".pt only: network input width (default: checkpoint's or 1280)"
+        "--width",
+        type=int,
+        help=f".pt only: network input width (default: checkpoint's or {DEFAULT_NET_SIZE[1]})",
     )
     parser.add_argument("--device", default="auto", help="auto (cuda if available), cpu, cuda, cuda:N")
     parser.add_argument(

@@ -13,10 +13,11 @@
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Iterable, Sequence
 from pathlib import Path, PurePosixPath
 from typing import NamedTuple
+
+from model.atomic import atomic_path
 
 
 class StereoPair(NamedTuple):
@@ -71,17 +72,9 @@ def train_list_line(pair: StereoPair) -> str:
 
 
 def write_train_list(path: str | os.PathLike[str], pairs: Sequence[StereoPair]) -> None:
-    """Write the 4-column training list for ``pairs`` atomically (temporary file + rename)."""
-    dest = Path(path)
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.writelines(train_list_line(p) + "\n" for p in pairs)
-        os.replace(tmp_name, dest)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
+    """Write the 4-column training list for ``pairs`` atomically (``model.atomic.atomic_path``)."""
+    with atomic_path(path) as tmp, tmp.open("w", encoding="utf-8") as f:
+        f.writelines(train_list_line(p) + "\n" for p in pairs)
 
 
 def pairs_with_proxies(pairs: Sequence[StereoPair], proxy_root: str | os.PathLike[str]) -> list[StereoPair]:

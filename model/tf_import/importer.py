@@ -10,7 +10,7 @@ The import maps each model variable onto the parameter that `model.tf_import.nam
 `global_step`/`Variable`, should a re-saved checkpoint hold one), and refuses a checkpoint with a missing, an
 extra, a mis-shaped or a non-float32 variable, listing them. It is exact, not approximate: `ConvReLU` and
 `DeconvReLU` reproduce TF 'SAME' padding and the warps reproduce the reference sampler, so the imported
-network gives the TF network's outputs (tests/model/test_tf_import.py).
+network gives the TF network's outputs (tests/model/tf_import/test_importer.py).
 
 TensorFlow (`tensorflow-cpu`, the `tf-import` extra) is imported only when a checkpoint is read.
 """
@@ -33,6 +33,7 @@ from tqdm import tqdm
 from model.checkpoint import CheckpointError, save_checkpoint
 from model.cli_common import OneLineArgumentParser, fail, setup_logging
 from model.network import ModelConfig, build_model
+from model.sizes import DEFAULT_NET_SIZE
 from model.tf_import.names import TF_TO_TORCH_PERMUTATION, tf_variable_name
 
 PROG = "mrm-import-tf"
@@ -41,9 +42,9 @@ TF_INSTALL_HINT = "pip install 'monoresmatch[tf-import]'"
 OPTIMIZER_SLOT_SUFFIXES = ("/Adam", "/Adam_1")
 #: Root-level scalars that are not model weights: Adam's power accumulators and a global step.
 NON_MODEL_SCALARS = frozenset({"beta1_power", "beta2_power", "global_step", "Variable"})
-#: Frame (height, width) the network sees per training dataset (spec §6; as `model.train.loop.DATASET_DEFAULTS`).
-#: All eight released models end on KITTI, and the reference tests them at 384x1280 (spec §7).
-FRAME_HW = {"kitti": (384, 1280), "cityscapes": (512, 1024)}
+#: Frame (height, width) the network sees per training dataset (spec §6; as `model.train.config.DATASET_DEFAULTS`).
+#: All eight released models end on KITTI, and the reference tests them at `DEFAULT_NET_SIZE` (spec §7).
+FRAME_HW = {"kitti": DEFAULT_NET_SIZE, "cityscapes": (512, 1024)}
 _SHARD_SUFFIX = re.compile(r"\.(index|meta|data-\d+-of-\d+)$")
 _LISTED = 10  # names listed per kind of problem in an error message
 

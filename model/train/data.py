@@ -37,6 +37,8 @@ from torch import Tensor
 from torch.utils.data import Dataset, Sampler
 
 from model.disp_io import read_disparity_png
+from model.nearest import resize_nearest
+from model.sizes import DEFAULT_NET_SIZE
 
 DatasetName = Literal["kitti", "cityscapes"]
 DATASETS: tuple[DatasetName, ...] = ("kitti", "cityscapes")
@@ -58,8 +60,8 @@ class DataConfig:
     """What the loader produces. Sizes in pixels: the frame is the resized full image, the crop a patch."""
 
     dataset: DatasetName = "kitti"
-    frame_height: int = 384
-    frame_width: int = 1280
+    frame_height: int = DEFAULT_NET_SIZE[0]
+    frame_width: int = DEFAULT_NET_SIZE[1]
     crop_height: int = 192
     crop_width: int = 640
     augment: bool = True  # flip-with-swap and colour augmentation; False gives plain crops (tests, debugging)
@@ -150,21 +152,6 @@ def read_list(list_path: Path, data_root: Path, proxy_root: Path) -> list[ListEn
     return entries
 
 
-def nearest_indices(in_size: int, out_size: int) -> np.ndarray:
-    """Source index of each output index for a nearest resize, as TF1 and torch compute it:
-    min(floor(dst * float32(in/out)), in - 1), in float32 arithmetic. (out_size,) int64."""
-    scale = np.float32(in_size) / np.float32(out_size)
-    src = np.floor(np.arange(out_size, dtype=np.float32) * scale).astype(np.int64)
-    return np.minimum(src, in_size - 1)
-
-
-def resize_nearest(array: np.ndarray, height: int, width: int) -> np.ndarray:
-    """Nearest-neighbour resize of (H, W) or (H, W, C) to (height, width[, C])."""
-    rows = nearest_indices(array.shape[0], height)
-    cols = nearest_indices(array.shape[1], width)
-    return array[rows[:, None], cols[None, :]]
-
-
 def cityscapes_rows(height: int) -> int:
     """Rows kept from a Cityscapes image or proxy: the top floor(4H/5) (MRM `(o_height * 4) / 5`)."""
     return (4 * height) // 5
@@ -213,10 +200,10 @@ def load_frame(entry: ListEntry, config: DataConfig) -> FrameSample:
 
     def image_to_frame(image: np.ndarray) -> np.ndarray:
         # tf.image.convert_image_dtype: uint8 -> float32 as x * (1 / 255), in float32
-        return resize_nearest(image, height, width).astype(np.float32) * np.float32(1.0 / 255.0)
+        return resize_nearest(image, (height, width)).astype(np.float32) * np.float32(1.0 / 255.0)
 
     def proxy_to_frame(disp_px: np.ndarray) -> np.ndarray:
-        return resize_nearest(disp_px, height, width) * to_frame_px
+        return resize_nearest(disp_px, (height, width)) * to_frame_px
 
     return FrameSample(
         left=image_to_frame(left),

@@ -7,17 +7,16 @@ loss terms, each summed over its scales, unweighted (spec §3), with the learnin
 from __future__ import annotations
 
 import csv
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from model.atomic import atomic_path
 from model.cli_common import CliError, OneLineArgumentParser
+from model.train.run_dir import LOSS_COLUMNS
 
 PROG = "python -m model.train.plot_log"
-TERMS = ("image", "image_refined", "smoothness", "smoothness_refined", "proxy", "proxy_refined")
 
 
 def read_log(path: Path) -> dict[str, np.ndarray]:
@@ -27,7 +26,7 @@ def read_log(path: Path) -> dict[str, np.ndarray]:
             rows = list(csv.DictReader(f))
     except OSError as exc:
         raise CliError(f"cannot read {path}: {exc.strerror or exc}") from exc
-    required = ("step", "loss", *TERMS, "lr")
+    required = ("step", "loss", *LOSS_COLUMNS, "lr")
     if not rows:
         raise CliError(f"{path} holds no training steps")
     missing = [c for c in required if c not in rows[0]]
@@ -68,7 +67,7 @@ def plot_log(log: dict[str, np.ndarray], out: Path, title: str | None = None) ->
     first, last = log["loss"][:k].mean(), log["loss"][-k:].mean()
     summary = f"mrm-train: {len(steps)} steps; mean of the first/last {k} steps {first:.3g} -> {last:.3g}"
     top.set_title(title or summary)
-    for i, term in enumerate(TERMS):
+    for i, term in enumerate(LOSS_COLUMNS):
         bottom.plot(steps, log[term], color=f"C{i}", lw=1, label=term)
     bottom.set_yscale("log")
     bottom.set_xlabel("step")
@@ -80,19 +79,11 @@ def plot_log(log: dict[str, np.ndarray], out: Path, title: str | None = None) ->
     lr_axis.set_ylim(0, 1.1 * float(log["lr"].max()))
     lr_axis.ticklabel_format(axis="y", style="sci", scilimits=(0, 0))
     lr_axis.set_ylabel("learning rate (dashed)")
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".png", dir=out.parent)
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=110)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the usual permissions of a new file
-        os.replace(tmp, out)
+        with atomic_path(out, suffix=".png") as tmp:
+            fig.savefig(tmp, dpi=110)
     finally:
         plt.close(fig)
-        Path(tmp).unlink(missing_ok=True)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -12,7 +12,7 @@ import pytest
 from PIL import Image
 
 from model.eval import kitti
-from model.eval.evaluate import main, nearest_indices
+from model.eval.evaluate import main
 from tests.conftest import DATA
 
 K2015 = DATA / "kitti2015_stereo_sample"
@@ -260,14 +260,3 @@ def test_wrong_prediction_shape(tmp_path: Path, capsys: pytest.CaptureFixture[st
     code, _, err = _run(argv, capsys)
     assert code == 1
     assert "(384, 1280)" in _last_line(err) and "(375, 1242)" in _last_line(err)
-
-
-@pytest.mark.parametrize(("n_in", "n_out"), [(375, 384), (1242, 1280), (370, 384), (1224, 1280), (1024, 640)])
-def test_nearest_indices_match_torch_nearest(n_in: int, n_out: int) -> None:
-    # The reference's input resize (TF1 nearest) picks floor(dst * in / out) like torch's 'nearest'.
-    torch = pytest.importorskip("torch")
-    ramp = torch.arange(n_in, dtype=torch.float64).reshape(1, 1, 1, n_in)
-    expected = (
-        torch.nn.functional.interpolate(ramp, size=(1, n_out), mode="nearest").flatten().long().tolist()
-    )
-    assert nearest_indices(n_in, n_out).tolist() == expected

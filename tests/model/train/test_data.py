@@ -27,7 +27,6 @@ from model.train.data import (
     colour_augment,
     draw_augment_params,
     load_frame,
-    nearest_indices,
     read_list,
     sample_generator,
 )
@@ -55,16 +54,6 @@ def no_augment(crop_y: int = 0, crop_x: int = 0, **changes: object) -> AugmentPa
     base = {"flip": False, "colour": False, "gamma": 1.0, "brightness": 1.0, "colours": (1.0, 1.0, 1.0)}
     base.update(changes)
     return AugmentParams(crop_y=crop_y, crop_x=crop_x, **base)  # type: ignore[arg-type]
-
-
-def test_nearest_indices_match_hand_values_and_torch() -> None:
-    # floor(dst * in / out): 383 * 375/384 = 374.02, 200 * 375/384 = 195.31, 1279 * 1242/1280 = 1241.03
-    rows, cols = nearest_indices(H0, 384), nearest_indices(W0, 1280)
-    assert (rows[0], rows[200], rows[383]) == (0, 195, 374)
-    assert (cols[100], cols[1000], cols[1279]) == (97, 970, 1241)
-    for size_in, size_out in ((H0, 384), (W0, 1280), (2048, 1024), (819, 512), (W0, 640), (300, 512)):
-        ref = F.interpolate(torch.arange(size_in, dtype=torch.float32).view(1, 1, 1, -1), (1, size_out))
-        np.testing.assert_array_equal(nearest_indices(size_in, size_out), ref.view(-1).long().numpy())
 
 
 def test_kitti_frame_is_nearest_resize_and_proxy_in_frame_pixels(originals: dict[str, np.ndarray]) -> None:
