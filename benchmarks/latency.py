@@ -5,7 +5,7 @@ frame (KITTI 2015 000046_10, 1242x375, unless `--image`) through every configura
 
 - `cpu-fp32`: onnxruntime's CPU execution provider (the reference of every error figure);
 - `openvino-fp32` / `openvino-bf16`: the OpenVINO execution provider on its CPU device with the OpenVINO
-  inference precision hint f32 / bf16 (AMX on this CPU), set through the EP's `load_config`;
+  inference precision hint f32 / bf16 (AMX where the CPU has it), set through the EP's `load_config`;
 - `cpu-int8`, `openvino-int8`, `openvino-int8-bf16`: a static QDQ int8 model (`--model-int8`) on the CPU EP,
   on OpenVINO with the non-quantized ops in f32, and on OpenVINO with them in bf16;
 
@@ -21,7 +21,7 @@ The FLOP floor, measured in the same run: FLOPs of the network pass (torch.utils
 size; 2 passes with flip) divided by the rate of a bf16 GEMM on this machine (torch matmul of two n x n bf16
 matrices, median of several runs, for each thread count). Every figure is also given as a ratio to that floor.
 The error of a configuration is mean |d - d_ref| / mean |d_ref| against `cpu-fp32` of the same flip variant at
-the largest thread count (the issue's "mean relative"), with the largest |d - d_ref| in px beside it.
+the largest thread count ("mean relative"), with the largest |d - d_ref| in px beside it.
 
 This is a shared machine: the 1-minute load average and the share of the cores the process got while timing
 (its CPU time / (wall time x threads)) are reported with each figure, so contended figures can be told apart.

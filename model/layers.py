@@ -76,9 +76,9 @@ class ConvReLU(nn.Conv2d):
         Parts are never concatenated: the result is the sum of each part's convolution with its slice of the
         input channels (bias once), then ReLU, equal to the conv of the concat to float rounding (~1e-7
         relative). Why: the reference concatenates few-channel disparities with features (66 = 32 + 2 + 32
-        channels at full resolution); on OpenVINO bf16 such a concat ran a reference kernel and the conv over
-        the misaligned channel count ~17x below the AMX rate; per-part convs are aligned and their sums fuse
-        into the convolutions (-14 % on the whole graph with OpenVINO 2026.4, neutral on 2025.4).
+        channels at full resolution); a runtime may run such a concat, and the conv over the misaligned
+        channel count, in slow generic kernels (OpenVINO bf16 does), while per-part convs are aligned and
+        their sums fuse into the convolutions.
         Called through the module (not a helper method) so exported nodes keep this layer's scope name.
         """
         if isinstance(x, Tensor):
@@ -128,8 +128,8 @@ def _sample_horizontal(img: Tensor, offset_px: Tensor) -> Tensor:
 
     Deliberate deviation (README): the reference forms x = j + offset as one float and takes floor/fraction
     of it; here the column is integer arithmetic, x0 = j + floor(offset) and f = offset - floor(offset).
-    That is the exact result the float32 sum rounds (by up to ~6e-5 px at x ~ 1279; 8.7e-6 on the golden
-    case) and, above all, keeps the indices exact when a runtime computes floats in bf16 (OpenVINO's bf16
+    That is the exact result the float32 sum rounds (by up to half a float32 ulp, ~6e-5 px at x ~ 1279)
+    and, above all, keeps the indices exact when a runtime computes floats in bf16 (OpenVINO's bf16
     inference precision, CUDA autocast): bf16 cannot hold column indices > 256. Each output pixel reads
     its two corners as whole channel vectors from a channels-last view (a row gather each).
     A NaN offset gives a NaN output (so training sees a non-finite loss), never an out-of-range index.
@@ -167,7 +167,7 @@ def warp_right(img: Tensor, disp_px: Tensor) -> Tensor:
     return _sample_horizontal(img, disp_px)
 
 
-#: Columns per block of `correlation_1d`'s matrix products (>= 2 * max_disp; 64 measured fastest on OpenVINO).
+#: Columns per block of `correlation_1d`'s matrix products (>= 2 * max_disp; tuned on OpenVINO's CPU device).
 CORRELATION_BLOCK = 64
 
 
@@ -179,7 +179,7 @@ def correlation_1d(x: Tensor, y: Tensor, max_disp: int = 20) -> Tensor:
     rounding, ~2e-7): per image row, blocks of `block` x columns (block, C) times the y window they can reach,
     (C, block + 2*max_disp), give every (column, shift) pair of the block; entry (i, i + k) of each product is
     shift k, read off as a band by the flat reshape trick (a row of length L + 1 walks a diagonal of L).
-    One MatMul instead of 41 slices, products and reductions: 2.4x faster on OpenVINO, and GEMM-friendly.
+    Why: one MatMul instead of 41 slices, products and reductions is GEMM work that every runtime does well.
     """
     batch, channels, height, width = x.shape
     span = 2 * max_disp + 1

@@ -27,7 +27,7 @@ immediately. So only one 4-path sum per pixel is ever stored: one ``H × W × ma
 (179 MB for KITTI at 192 disparities, 805 MB for a 2048×1024 Cityscapes frame), reused across calls.
 Costs, path terms and sums are 16-bit integers so that the per-disparity loops vectorize. The numba
 kernels release the GIL and run on plain Python threads; they are compiled once and cached on disk
-(``cache=True``), so only the first call in a fresh environment pays the compilation (~5-10 s).
+(``cache=True``), so only the first call in a fresh environment pays the compilation (see ``warm_up``).
 """
 
 from __future__ import annotations
@@ -387,8 +387,9 @@ _SCRATCH = threading.local()
 def _scratch_volume(height: int, width: int, max_disp: int) -> np.ndarray:
     """An uninitialised uint16 ``(H, W, max_disp)`` array, reused by later calls of this thread.
 
-    A fresh 179 MB allocation (KITTI, 192 disparities) costs ~25 ms of page faults per pair; keeping the
-    last one per thread avoids that in dataset runs (the memory stays allocated until the thread ends).
+    A fresh allocation of that size (179 MB for KITTI at 192 disparities) pays its page faults again on
+    every pair; keeping the last one per thread avoids that in dataset runs (the memory stays allocated
+    until the thread ends).
     """
     shape = (height, width, max_disp)
     buf = getattr(_SCRATCH, "volume", None)

@@ -1,4 +1,4 @@
-"""`mrm-bench` (export/bench.py): structure of its table and JSON, and that every derived figure comes from the
+"""`mrm-bench` (benchmarks/latency.py): structure of its table and JSON, and that every derived figure comes from the
 measured numbers. A stand-in graph with the export's contract (uint8 (N, H, W, 3) -> float32 (N, H, W), `mrm.*`
 metadata for a 64x128 net) keeps this fast; the real graph's accuracy is tests/export/test_reduced_precision.py.
 """

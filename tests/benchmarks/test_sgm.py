@@ -1,4 +1,4 @@
-"""SGM benchmark helpers (model/sgm_bench.py)."""
+"""SGM benchmark helpers (benchmarks/sgm.py)."""
 
 from __future__ import annotations
 

@@ -119,7 +119,7 @@ def _kitti_image(height: int, width: int) -> Tensor:
     return torch.from_numpy(rgb.astype(np.float32) / 255.0).permute(2, 0, 1)[None]
 
 
-@pytest.mark.slow  # ~15 s on an idle 2-core CPU, up to a minute on a loaded one (3 forward passes at 192x640)
+@pytest.mark.slow  # 3 forward passes of the full network at 192x640 and an ONNX export
 def test_onnx_export_matches_torch(real_net: MonoResMatch, tmp_path) -> None:
     onnx = pytest.importorskip("onnx")
     ort = pytest.importorskip("onnxruntime")
@@ -129,7 +129,7 @@ def test_onnx_export_matches_torch(real_net: MonoResMatch, tmp_path) -> None:
         expected = [t.numpy() for t in wrapper(image)]
     path = tmp_path / "mrm.onnx"
     names = [f"initial{s}" for s in range(7)] + [f"refined{s}" for s in range(3)]
-    # legacy TorchScript exporter: opset 17 as asked, and 5x faster than dynamo here (dynamo also works)
+    # legacy TorchScript exporter: opset 17 as asked, and a faster export than dynamo (dynamo also works)
     torch.onnx.export(
         wrapper,
         (image,),

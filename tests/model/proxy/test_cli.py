@@ -1,4 +1,4 @@
-"""mrm-proxy (model/proxy_cli.py): single pair, dataset runs, resume, atomic writes, failures, shards, args."""
+"""mrm-proxy (model/proxy/cli.py): single pair, dataset runs, resume, atomic writes, failures, shards, args."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Image and training file lists (model/filelists.py)."""
+"""Image and training file lists (model/proxy/filelists.py)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Census SGM proxy labels (model/sgm.py): against a plain numpy reference, synthetic pairs and KITTI."""
+"""Census SGM proxy labels (model/proxy/sgm.py): against a plain numpy reference, synthetic pairs and KITTI."""
 
 from __future__ import annotations
 

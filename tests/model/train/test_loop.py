@@ -97,7 +97,7 @@ def test_loss_falls_and_run_outputs(trained_run: Path) -> None:
     rows = read_log(trained_run)
     assert [int(r["step"]) for r in rows] == list(range(1, STEPS + 1))
     first, last = np.mean([r["loss"] for r in rows[:5]]), np.mean([r["loss"] for r in rows[-5:]])
-    assert last < 0.8 * first, (first, last)  # measured here: 120.9 -> 91.6 (0.76)
+    assert last < 0.8 * first, (first, last)
     for row in rows:  # the total is the weighted sum of the logged terms (spec §3)
         terms = row["proxy"] + row["proxy_refined"] + row["image"] + row["image_refined"]
         assert row["loss"] == pytest.approx(
