@@ -27,7 +27,7 @@ immediately. So only one 4-path sum per pixel is ever stored: one ``H × W × ma
 (179 MB for KITTI at 192 disparities, 805 MB for a 2048×1024 Cityscapes frame), reused across calls.
 Costs, path terms and sums are 16-bit integers so that the per-disparity loops vectorize. The numba
 kernels release the GIL and run on plain Python threads; they are compiled once and cached on disk
-(``cache=True``), so only the first call in a fresh environment pays the compilation (~5-10 s).
+(``cache=True``), so only the first call in a fresh environment pays the compilation (see ``warm_up``).
 """
 
 from __future__ import annotations
@@ -204,6 +204,24 @@ def _parabola(bi: np.int64, c_minus: np.int32, c_best: np.int32, c_plus: np.int3
     return np.float32(bi + (c_minus - c_plus) / (2.0 * den))
 
 
+@njit(cache=True)
+def _decide_right_row(tot: np.ndarray, rkey: np.ndarray, y: int, disp_r: np.ndarray) -> None:
+    """Phase 1, after a row's left decisions: the right WTA + sub-pixel disparities of row ``y`` from the
+    keys gathered along the diagonals (``rkey`` is indexed by reversed right column)."""
+    width, nd = tot.shape
+    for xr in range(width):
+        bi = np.int64(rkey[width - 1 - xr] & np.uint32(0xFFFF))
+        if 0 < bi < min(nd, width - xr) - 1:
+            disp_r[y, xr] = _parabola(
+                bi,
+                np.int32(tot[xr + bi - 1, bi - 1]),
+                np.int32(tot[xr + bi, bi]),
+                np.int32(tot[xr + bi + 1, bi + 1]),
+            )
+        else:
+            disp_r[y, xr] = np.float32(bi)
+
+
 @njit(cache=True, nogil=True)
 def _sweep(
     task: int,
@@ -288,17 +306,7 @@ def _sweep(
             else:
                 disp_l[y, x] = np.float32(bi)
         if phase == 1:
-            for xr in range(width):
-                bi = np.int64(rkey[width - 1 - xr] & np.uint32(0xFFFF))
-                if 0 < bi < min(nd, width - xr) - 1:
-                    disp_r[y, xr] = _parabola(
-                        bi,
-                        np.int32(tot[xr + bi - 1, bi - 1]),
-                        np.int32(tot[xr + bi, bi]),
-                        np.int32(tot[xr + bi + 1, bi + 1]),
-                    )
-                else:
-                    disp_r[y, xr] = np.float32(bi)
+            _decide_right_row(tot, rkey, y, disp_r)
 
 
 @njit(cache=True, nogil=True)
@@ -379,8 +387,9 @@ _SCRATCH = threading.local()
 def _scratch_volume(height: int, width: int, max_disp: int) -> np.ndarray:
     """An uninitialised uint16 ``(H, W, max_disp)`` array, reused by later calls of this thread.
 
-    A fresh 179 MB allocation (KITTI, 192 disparities) costs ~25 ms of page faults per pair; keeping the
-    last one per thread avoids that in dataset runs (the memory stays allocated until the thread ends).
+    A fresh allocation of that size (179 MB for KITTI at 192 disparities) pays its page faults again on
+    every pair; keeping the last one per thread avoids that in dataset runs (the memory stays allocated
+    until the thread ends).
     """
     shape = (height, width, max_disp)
     buf = getattr(_SCRATCH, "volume", None)

@@ -29,6 +29,7 @@ import numpy as np
 import pytest
 import torch
 
+from benchmarks.recipe import HEADS, recipe_weights
 from model.checkpoint import CheckpointError, check_state_dict, model_config_from, read_checkpoint
 from model.layers import ConvReLU, DeconvReLU, correlation_1d
 from model.network import MonoResMatch, build_model
@@ -37,7 +38,6 @@ from model.tf_import import importer as tf_import
 from model.tf_import.names import read_variable_table
 from tests.conftest import GOLDEN as GOLDEN_DIR
 from tests.conftest import REPO
-from tests.model.test_golden import HEADS, recipe_weights
 
 needs_tf = pytest.mark.skipif(
     importlib.util.find_spec("tensorflow") is None,
