@@ -42,8 +42,8 @@ THREADS = len(os.sched_getaffinity(0))
 
 @pytest.fixture(scope="module")
 def fp32_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from benchmarks.recipe import write_recipe_checkpoint
     from export.onnx_export import export_model
-    from tests.model.test_golden import write_recipe_checkpoint
 
     missing = [p for p in (*CALIBRATION, *EVALUATION) if not p.is_file()]
     if missing:

@@ -121,8 +121,9 @@ def _kitti_image(height: int, width: int) -> Tensor:
 
 @pytest.mark.slow  # 3 forward passes of the full network at 192x640 and an ONNX export
 def test_onnx_export_matches_torch(real_net: MonoResMatch, tmp_path) -> None:
-    onnx = pytest.importorskip("onnx")
-    ort = pytest.importorskip("onnxruntime")
+    import onnx
+    import onnxruntime as ort
+
     image = _kitti_image(192, 640)
     wrapper = _AllOutputs(real_net).eval()
     with torch.no_grad():

@@ -270,8 +270,7 @@ def test_bad_list_lines_give_one_line_and_status_2(
 
 def test_console_script_help() -> None:
     script = Path(sys.executable).with_name("mrm-proxy")
-    if not script.exists():
-        pytest.skip("mrm-proxy console script not installed (pip install -e .)")
+    assert script.exists(), "mrm-proxy console script not installed (pip install -e .)"
     done = subprocess.run(
         [str(script), "--help"], capture_output=True, text=True, timeout=60, env=dict(os.environ)
     )

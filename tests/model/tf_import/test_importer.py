@@ -14,7 +14,6 @@ The checkpoints are written in a subprocess because `disable_v2_behavior()` is p
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import re
@@ -38,11 +37,6 @@ from model.tf_import import importer as tf_import
 from model.tf_import.names import read_variable_table
 from tests.conftest import GOLDEN as GOLDEN_DIR
 from tests.conftest import REPO
-
-needs_tf = pytest.mark.skipif(
-    importlib.util.find_spec("tensorflow") is None,
-    reason="tensorflow is not installed (pip install 'monoresmatch[tf-import]')",
-)
 
 TABLE_MD = GOLDEN_DIR / "tf_checkpoint_variables.md"
 GOLDEN = GOLDEN_DIR / "case_a_128x256.npz"
@@ -118,7 +112,9 @@ def write_tf1_checkpoints(jobs_json: str) -> None:
 
 def _tf() -> Any:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-    return pytest.importorskip("tensorflow", reason="tensorflow is not importable")
+    import tensorflow as tf  # the tf-import extra
+
+    return tf
 
 
 @pytest.fixture(scope="module")
@@ -183,7 +179,6 @@ def net(imported: Path) -> MonoResMatch:
 # ------------------------------------------------------------------------------------------ 1. the import
 
 
-@needs_tf
 def test_written_checkpoint_is_a_reference_training_checkpoint(tf_dirs: dict[str, Path]) -> None:
     names = dict(_tf().train.list_variables(str(tf_dirs["full"] / f"model-{STEP}")))
     assert len(names) == 332  # 110 model tensors + 220 Adam slots + 2 beta powers, no global step
@@ -191,7 +186,6 @@ def test_written_checkpoint_is_a_reference_training_checkpoint(tf_dirs: dict[str
     assert {"beta1_power", "beta2_power"} <= set(names) and "Variable" not in names
 
 
-@needs_tf
 def test_every_parameter_equals_its_tf_tensor(imported: Path, tf_tensors: dict[str, np.ndarray]) -> None:
     payload = read_checkpoint(imported)
     state = payload["model"]
@@ -219,7 +213,6 @@ def test_every_parameter_equals_its_tf_tensor(imported: Path, tf_tensors: dict[s
     }
 
 
-@needs_tf
 def test_directory_resolves_to_latest_checkpoint(tf_dirs: dict[str, Path]) -> None:
     assert tf_import.resolve_prefix(tf_dirs["full"]) == tf_dirs["full"] / f"model-{STEP}"
     assert (
@@ -229,7 +222,6 @@ def test_directory_resolves_to_latest_checkpoint(tf_dirs: dict[str, Path]) -> No
         tf_import.resolve_prefix(tf_dirs["full"] / "model-5")
 
 
-@needs_tf
 @pytest.mark.parametrize(
     ("variant", "message"),
     [
@@ -254,7 +246,6 @@ def test_mismatched_checkpoint_is_refused(
     assert not out.exists()
 
 
-@needs_tf
 def test_unreadable_checkpoint_is_refused(
     tf_dirs: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -323,7 +314,6 @@ LAYERS = [
 SIZES = [(1, 8, 12), (2, 16, 20), (1, 28, 12)]  # (B, H, W), divisible by every stride-2 conv's stride
 
 
-@needs_tf
 @pytest.mark.parametrize(("kind", "module", "scope", "stride"), LAYERS, ids=[row[0] for row in LAYERS])
 def test_layer_matches_tf_op(
     kind: str, module: str, scope: str, stride: int, net: MonoResMatch, tf_tensors
@@ -462,7 +452,6 @@ def _tolerance(name: str) -> float:
     return WARPED_TOL if name in ("conv1b", "e_L") else FEATURE_TOL
 
 
-@needs_tf
 def test_tf_graph_from_spec_reproduces_authors_graph(tf_tensors: dict[str, np.ndarray]) -> None:
     """Validates `TfNetwork`: on the golden recipe it gives the authors' graph's arrays. The recipe is the
     checkpoint's values with the head biases back at the constant 4."""
@@ -480,7 +469,6 @@ def test_tf_graph_from_spec_reproduces_authors_graph(tf_tensors: dict[str, np.nd
         assert np.abs(value - golden[name]).max() <= _tolerance(name), name
 
 
-@needs_tf
 def test_imported_network_matches_tf_graph(net: MonoResMatch, tf_tensors: dict[str, np.ndarray]) -> None:
     image = np.random.default_rng(1).random((1, 128, 256, 3), dtype=np.float32)
     ref = TfNetwork(_tf(), tf_tensors)(image)
