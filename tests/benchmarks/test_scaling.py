@@ -15,7 +15,7 @@ import httpx
 import pytest
 
 from benchmarks import scaling
-from tests.benchmarks.test_latency import write_standin
+from tests.tiny_onnx import write_tiny_model
 
 
 class _Name(BaseHTTPRequestHandler):
@@ -58,7 +58,7 @@ def test_the_proxy_hands_connections_to_the_backends_in_turn(backends: list[int]
 
 @pytest.mark.slow
 def test_a_small_run_reports_every_point(tmp_path: Path) -> None:
-    model = write_standin(tmp_path / "standin.onnx", flip=False)
+    model = write_tiny_model(tmp_path / "standin.onnx", (64, 128), flip=False)
     out = io.StringIO()
     argv = [
         "--model",

@@ -40,7 +40,7 @@ from export.weights_registry import BY_NAME, MODELS
 from model.checkpoint import read_checkpoint
 from model.tf_import.importer import expected_variables
 from tests.conftest import KITTI_LEFT, REPO
-from tests.model.tf_import.test_importer import DISP_TOL, STEP, TfNetwork, needs_tf
+from tests.model.tf_import.test_importer import DISP_TOL, STEP, TfNetwork
 from tests.oracles.postprocess_np import post_process_disparity
 from tests.service.conftest import start_server
 
@@ -332,7 +332,6 @@ def test_zip_without_a_checkpoint_fails(server: FakeServer, cache: Path, tmp_pat
     assert files_under(out) == [] and files_under(cache / "work") == []
 
 
-@needs_tf
 def test_checkpoint_with_missing_and_extra_variables_is_refused(
     server: FakeServer, cache: Path, tmp_path: Path, partial_checkpoint: Path, capsys
 ) -> None:
@@ -392,7 +391,6 @@ def _tf_reference(prefix: Path, rgb: np.ndarray) -> np.ndarray:
     return post_process_disparity(refined)
 
 
-@needs_tf
 @pytest.mark.slow
 def test_fetch_from_a_mirror_gives_the_tf_networks_disparity(
     server: FakeServer, cache: Path, tmp_path: Path, full_checkpoint: Path, capsys
