@@ -16,7 +16,9 @@ from fastapi import FastAPI
 
 from service import routes_depth, routes_model, routes_ops
 from service.deps import ServiceState
+from service.docs import install_docs
 from service.errors import ModelLoadError
+from service.guard import ResponseGuardMiddleware
 from service.handlers import install_exception_handlers
 from service.inference import InferenceLimiter
 from service.metrics import MetricsMiddleware, ServiceMetrics
@@ -47,11 +49,11 @@ async def _load_in_background(state: ServiceState, loader: SessionLoader) -> Non
         session = await asyncio.to_thread(loader, state.settings)
     except ModelLoadError as exc:
         log.error("model not loaded: %s", exc.detail)
-        state.mark_failed(exc.detail)
+        state.mark_failed(exc.public_detail)
         return
     except Exception as exc:
         log.exception("model not loaded")
-        state.mark_failed(f"{type(exc).__name__}: {exc}")
+        state.mark_failed(f"{type(exc).__name__} (details in the server log)")
         return
     state.mark_ready(session, time.perf_counter() - start)
     log.info("ready: %s on %s", session.info.model_id, session.provider)
@@ -84,12 +86,20 @@ def create_app(
         summary="Monocular depth (Tosi et al., CVPR 2019) from one image, on CPU with onnxruntime",
         version="0.1.0",
         lifespan=lifespan,
+        docs_url=None,
+        redoc_url=None,
     )
     install_exception_handlers(app)
     app.include_router(routes_depth.router)
     app.include_router(routes_model.router)
     app.include_router(routes_ops.router)
-    # Added last = outermost: metrics see every answer, including the body limit's early 413.
-    app.add_middleware(BodySizeLimitMiddleware, max_bytes=settings.max_upload_bytes)
+    if settings.docs:
+        install_docs(app)
+    # Added last = outermost: metrics see every answer, including the body limit's early 413 and the
+    # guard's 503 for requests cancelled at shutdown.
+    app.add_middleware(
+        BodySizeLimitMiddleware, max_bytes=settings.max_upload_bytes, timeout_s=settings.body_timeout_s
+    )
+    app.add_middleware(ResponseGuardMiddleware)
     app.add_middleware(MetricsMiddleware, metrics=metrics, static_paths=frozenset(app.openapi()["paths"]))
     return app

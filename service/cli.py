@@ -2,22 +2,24 @@
 
 On SIGTERM/SIGINT the server stops accepting connections and lets in-flight requests finish (at most
 `--shutdown-timeout-s`); then uvicorn re-raises the signal, so the process ends with that signal's status
-(143 in a shell for SIGTERM), as an orchestrator expects of a service that honoured it.
+(143 in a shell for SIGTERM), as an orchestrator expects of a service that honoured it. Connection limits
+and timeouts (MRM_MAX_CONNECTIONS, MRM_HEADER_TIMEOUT_S, MRM_BODY_TIMEOUT_S, ...) are `service.server`'s.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
-import math
 from collections.abc import Sequence
 from pathlib import Path
 
 import uvicorn
 from pydantic import ValidationError
+from uvicorn.config import STARTUP_FAILURE
 
 from model.cli_common import OneLineArgumentParser, fail, setup_logging
 from service.app import create_app
+from service.server import install_resource_error_filter, uvicorn_config
 from service.settings import Settings
 
 PROG = "mrm-serve"
@@ -29,7 +31,7 @@ _FLAGS: dict[str, tuple[str, type, str]] = {
     "--port": ("port", int, "bind port (MRM_PORT; default 8000)"),
     "--threads": ("threads", int, "onnxruntime threads, 0 = all available cores (MRM_THREADS)"),
     "--max-upload-bytes": ("max_upload_bytes", int, "largest request body (MRM_MAX_UPLOAD_BYTES; 20 MiB)"),
-    "--max-pixels": ("max_pixels", int, "largest image, width x height (MRM_MAX_PIXELS; 40000000)"),
+    "--max-pixels": ("max_pixels", int, "largest image, width x height (MRM_MAX_PIXELS; 12000000)"),
     "--max-concurrency": ("max_concurrency", int, "inferences at once (MRM_MAX_CONCURRENCY; 1)"),
     "--queue-size": ("queue_size", int, "requests waiting beyond those running (MRM_QUEUE_SIZE; 8)"),
     "--timeout-s": ("timeout_s", float, "queue wait + inference limit, seconds (MRM_TIMEOUT_S; 30)"),
@@ -77,8 +79,9 @@ def _one_line(exc: ValidationError) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Serve until SIGTERM/SIGINT (see the module docstring for the exit status); uvicorn exits 1 if it cannot
-    bind. Returns 0 when the server stops without a signal."""
+    """Serve until SIGTERM/SIGINT (see the module docstring for the exit status); exits 1 with a one-line
+    reason if the server cannot start (port in use, bad bind address). Returns 0 when the server stops
+    without a signal."""
     args = build_parser().parse_args(argv)
     try:
         settings = settings_from(args)
@@ -86,16 +89,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         fail(PROG, f"bad settings: {_one_line(exc)}", exit_code=2)
     setup_logging(verbose=settings.log_level == "debug")
     logging.getLogger().setLevel(settings.log_level.upper())
-    server = uvicorn.Server(
-        uvicorn.Config(
-            create_app(settings),
-            host=settings.host,
-            port=settings.port,
-            log_config=None,  # keep the root logger set up above: one format for uvicorn and the service
-            lifespan="on",
-            timeout_graceful_shutdown=math.ceil(settings.shutdown_timeout_s),
-            server_header=False,
-        )
-    )
-    server.run()
+    install_resource_error_filter()
+    server = uvicorn.Server(uvicorn_config(create_app(settings), settings))
+    try:
+        server.run()
+    except SystemExit as exc:  # uvicorn exits 3 when it cannot bind; its log says why
+        if exc.code == STARTUP_FAILURE:
+            fail(PROG, f"could not start on {settings.host}:{settings.port} (see the log above)", exit_code=1)
+        raise
     return 0

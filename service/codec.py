@@ -8,6 +8,7 @@ from __future__ import annotations
 import base64
 import io
 import json
+import math
 from dataclasses import dataclass
 from enum import Enum
 
@@ -28,6 +29,8 @@ SUPPORTED_FORMATS = ("JPEG", "PNG", "WEBP", "BMP", "TIFF")
 MIN_SIDE_PX = 16
 PNG_SCALE = 256  # KITTI convention: stored value = quantity * 256, 0 = invalid
 _PNG_MAX = np.iinfo(np.uint16).max
+_NPY_HEADER_BYTES = 128  # numpy's format 1.0 header of a 2-D float32 array, padded to 64 bytes
+_JSON_FIELDS_BYTES = 1024  # everything in the JSON document but the base64 data, with room to spare
 _16BIT_GREY_MODES = ("I;16", "I;16L", "I;16B", "I;16N", "I")
 
 # Magma as a degree-6 polynomial per channel (t in [0, 1] -> RGB in [0, 1]), lowest power first: a close fit
@@ -69,36 +72,48 @@ def decode_image(data: bytes, *, max_pixels: int, min_side_px: int = MIN_SIDE_PX
     The size is checked from the header, before any pixel is decoded (decompression bombs): more than
     `max_pixels` raises ImageTooLargeError, a side under `min_side_px` ImageTooSmallError. Grey, palette,
     RGBA (alpha dropped), CMYK and 16-bit images (high byte kept) become RGB. Not an image ->
-    UnsupportedImageError; a broken or truncated file -> CorruptImageError.
+    UnsupportedImageError; a broken or truncated file -> CorruptImageError. Error details name the format
+    and the problem, never the decoder's own message (it exposes library internals).
     """
+    with _open_checked(data, max_pixels, min_side_px) as image:
+        try:
+            image.load()
+            oriented = ImageOps.exif_transpose(image)
+        except Exception as exc:  # Pillow's decoders raise many types on truncated or fuzzed data
+            raise CorruptImageError(f"corrupt or truncated {image.format} image") from exc
+    return _to_rgb(oriented)
+
+
+def peek_size(data: bytes, *, max_pixels: int, min_side_px: int = MIN_SIDE_PX) -> tuple[int, int]:
+    """(width, height) as stored, read from the header only, with decode_image's checks and errors."""
+    with _open_checked(data, max_pixels, min_side_px) as image:
+        return image.size
+
+
+def _open_checked(data: bytes, max_pixels: int, min_side_px: int) -> Image.Image:
+    """The lazily opened image, once its header says it is a supported format of an acceptable size."""
     if not data:
         raise EmptyImageError("empty body: no image data")
     try:
         image = Image.open(io.BytesIO(data), formats=SUPPORTED_FORMATS)
     except Image.DecompressionBombError as exc:
-        raise ImageTooLargeError(f"image too large: {exc}") from exc
+        raise ImageTooLargeError("image too large: its header claims a decompression bomb's size") from exc
     except UnidentifiedImageError as exc:
         raise UnsupportedImageError(
             "not an image in a supported format (JPEG, PNG, WebP, BMP, TIFF)"
         ) from exc
     except Exception as exc:  # a plugin that recognised its magic bytes and then hit a broken header
-        raise CorruptImageError(f"corrupt image header: {exc}") from exc
-    with image:
-        width, height = image.size
-        if width * height > max_pixels:
-            raise ImageTooLargeError(
-                f"image of {width}x{height} = {width * height} pixels exceeds max_pixels={max_pixels}"
-            )
-        if min(width, height) < min_side_px:
-            raise ImageTooSmallError(
-                f"image of {width}x{height}: each side must be at least {min_side_px} px"
-            )
-        try:
-            image.load()
-            oriented = ImageOps.exif_transpose(image)
-        except Exception as exc:  # Pillow's decoders raise many types on truncated or fuzzed data
-            raise CorruptImageError(f"corrupt or truncated {image.format} image: {exc}") from exc
-    return _to_rgb(oriented)
+        raise CorruptImageError("corrupt image header") from exc
+    width, height = image.size
+    if width * height > max_pixels:
+        image.close()
+        raise ImageTooLargeError(
+            f"image of {width}x{height} = {width * height} pixels exceeds max_pixels={max_pixels}"
+        )
+    if min(width, height) < min_side_px:
+        image.close()
+        raise ImageTooSmallError(f"image of {width}x{height}: each side must be at least {min_side_px} px")
+    return image
 
 
 def _to_rgb(image: Image.Image) -> np.ndarray:
@@ -165,7 +180,11 @@ def map_stats(values: np.ndarray) -> dict[str, float | None]:
 
 
 def encode_json(values: np.ndarray, quantity: Quantity) -> bytes:
-    """JSON: quantity, unit, shape, stats, and the data as base64 little-endian float32, row-major (H, W)."""
+    """JSON: quantity, unit, shape, stats, and the data as base64 little-endian float32, row-major (H, W).
+
+    The base64 text is spliced in as bytes rather than through `json.dumps`: the same document, without
+    three more copies of the largest part of it in memory.
+    """
     height, width = values.shape
     document = {
         "quantity": quantity.value,
@@ -176,9 +195,20 @@ def encode_json(values: np.ndarray, quantity: Quantity) -> bytes:
         "byte_order": "little",
         "layout": "row-major (height, width)",
         "stats": map_stats(values),
-        "data_base64": base64.b64encode(values.astype("<f4").tobytes()).decode("ascii"),
     }
-    return json.dumps(document).encode("utf-8")
+    head = json.dumps(document)[:-1].encode("utf-8")
+    data = base64.b64encode(np.ascontiguousarray(values, dtype="<f4").data)
+    return b"".join((head, b', "data_base64": "', data, b'"}'))
+
+
+def encoded_size(fmt: OutputFormat, height: int, width: int) -> int | None:
+    """Bytes an (H, W) map takes as `fmt`: exact for npy, an upper bound for json, None for the PNG formats
+    (compressed: no fixed size, at most a few bytes per pixel)."""
+    if fmt is OutputFormat.NPY:
+        return _NPY_HEADER_BYTES + 4 * height * width
+    if fmt is OutputFormat.JSON:
+        return _JSON_FIELDS_BYTES + 4 * math.ceil(4 * height * width / 3)
+    return None
 
 
 def magma(t: np.ndarray) -> np.ndarray:

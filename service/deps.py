@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+import time
+from dataclasses import dataclass, field
 from typing import Annotated, Literal
 
 from fastapi import Depends, Request
@@ -14,6 +16,10 @@ from service.session import DepthSession
 from service.settings import Settings
 
 LoadStatus = Literal["loading", "ready", "failed"]
+#: Retry-After while loading is the time loading has taken so far (as long again), within these bounds, s.
+LOADING_RETRY_AFTER_S = (1, 30)
+#: Retry-After once loading failed: only a restart with a fixed model helps; probes need not hurry.
+FAILED_RETRY_AFTER_S = 60
 
 
 @dataclass
@@ -27,13 +33,24 @@ class ServiceState:
     reason: str = "model loading and warming up"
     session: DepthSession | None = None
     load_s: float | None = None
+    started: float = field(default_factory=time.monotonic)
 
     def mark_ready(self, session: DepthSession, load_s: float) -> None:
         self.session, self.load_s, self.status, self.reason = session, load_s, "ready", "ready"
+        if session.warmup_run_s is not None:
+            self.limiter.estimate_run_s(session.warmup_run_s)
         self.metrics.ready.set(1)
 
     def mark_failed(self, reason: str) -> None:
         self.status, self.reason = "failed", f"model not loaded: {reason}"
+
+    def not_ready(self) -> ModelNotReadyError:
+        """The 503 to answer while there is no session, with a Retry-After for the load status."""
+        if self.status == "failed":
+            return ModelNotReadyError(self.reason, FAILED_RETRY_AFTER_S)
+        low, high = LOADING_RETRY_AFTER_S
+        elapsed = math.ceil(time.monotonic() - self.started)
+        return ModelNotReadyError(self.reason, min(high, max(low, elapsed)))
 
 
 def get_state(request: Request) -> ServiceState:
@@ -59,7 +76,7 @@ def get_limiter(state: StateDep) -> InferenceLimiter:
 def get_session(state: StateDep) -> DepthSession:
     """The ready session, or ModelNotReadyError (503) with the reason it is not ready."""
     if state.session is None:
-        raise ModelNotReadyError(state.reason)
+        raise state.not_ready()
     return state.session
 
 

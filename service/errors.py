@@ -42,6 +42,18 @@ class BodyTooLargeError(ServiceError):
     """The request body is longer than `max_upload_bytes`."""
 
 
+class BodyTimeoutError(ServiceError):
+    """The request body did not arrive within `body_timeout_s` (slow client, or a Content-Length it never sends)."""
+
+
+class OutputTooLargeError(ServiceError):
+    """The requested output format would be larger than `max_output_bytes` for this image."""
+
+
+class ClientDisconnectedError(ServiceError):
+    """The client closed the connection before its answer (during the upload, or while queued)."""
+
+
 class BadRequestError(ServiceError):
     """A well-formed HTTP request the service cannot use (missing multipart field, wrong content type)."""
 
@@ -51,7 +63,11 @@ class UnsupportedContentTypeError(ServiceError):
 
 
 class ModelNotReadyError(ServiceError):
-    """The model is still loading or warming up, or failed to load."""
+    """The model is still loading or warming up, or failed to load; retry after `retry_after_s` seconds."""
+
+    def __init__(self, detail: str, retry_after_s: int) -> None:
+        super().__init__(detail)
+        self.retry_after_s = retry_after_s
 
 
 class QueueFullError(ServiceError):
@@ -67,4 +83,12 @@ class InferenceTimeoutError(ServiceError):
 
 
 class ModelLoadError(ServiceError):
-    """The ONNX file is missing, unreadable, or does not follow the model contract."""
+    """The ONNX file is missing, unreadable, or does not follow the model contract.
+
+    `detail` is for the log and the CLI (full path, onnxruntime's own message); `public_detail` (default:
+    `detail`) is what `/readyz` shows, so that a probe learns the file name and a short reason only.
+    """
+
+    def __init__(self, detail: str, public_detail: str | None = None) -> None:
+        super().__init__(detail)
+        self.public_detail = public_detail if public_detail is not None else detail

@@ -1,8 +1,9 @@
 """Prometheus metrics of one app: requests by route and status, latencies, queue depth, inferences in flight.
 
 Each app owns its registry (so several apps in one process, as in tests, do not collide). The request
-middleware is pure ASGI and labels by route template (`/v1/depth`), never by an arbitrary raw path, so
-unknown paths cannot blow up the label set.
+middleware is pure ASGI and labels by route template (`/v1/depth`), never by an arbitrary raw path, and by
+one of the standard methods or `other`, so nothing a client sends can blow up the label set. A client that
+left before its answer is counted with status 499.
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 _LATENCY_BUCKETS_S = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0)
 UNMATCHED_ROUTE = "<unmatched>"
+KNOWN_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "DELETE", "PATCH", "OPTIONS", "TRACE", "CONNECT"})
+OTHER_METHOD = "other"
 
 
 class ServiceMetrics:
@@ -80,6 +83,11 @@ def route_template(scope: Scope, static_paths: Collection[str]) -> str:
     return scope["path"] if scope["path"] in static_paths else UNMATCHED_ROUTE
 
 
+def method_label(method: str) -> str:
+    """`method` when it is a standard HTTP method, else OTHER_METHOD."""
+    return method if method in KNOWN_METHODS else OTHER_METHOD
+
+
 class MetricsMiddleware:
     """Counts every HTTP response (including those other middleware answer early) and times it."""
 
@@ -105,5 +113,6 @@ class MetricsMiddleware:
             await self.app(scope, receive, send_recording_status)
         finally:
             route = route_template(scope, self.static_paths)
-            self.metrics.requests.labels(route=route, method=scope["method"], status=str(status)).inc()
+            labels = {"route": route, "method": method_label(scope["method"]), "status": str(status)}
+            self.metrics.requests.labels(**labels).inc()
             self.metrics.request_latency.labels(route=route).observe(time.perf_counter() - start)

@@ -6,7 +6,6 @@ from fastapi import APIRouter, Response
 from pydantic import BaseModel
 
 from service.deps import MetricsDep, StateDep
-from service.errors import ModelNotReadyError
 
 router = APIRouter(tags=["operations"])
 
@@ -31,7 +30,7 @@ async def healthz() -> StatusResponse:
 )
 async def readyz(state: StateDep) -> StatusResponse:
     if state.session is None:
-        raise ModelNotReadyError(state.reason)
+        raise state.not_ready()
     return StatusResponse(status="ready")
 
 

@@ -212,6 +212,13 @@ class DepthSession:
         self.providers: tuple[str, ...] = tuple(session.get_providers())
         #: the arithmetic of the convolutions: the OpenVINO hint, or "f32" on the plain CPU provider
         self.precision = precision if self.provider == OPENVINO_EP else "f32"
+        # Shrink the CPU arena back at the end of every run: without it the arena keeps the peak of the
+        # largest image ever served (1.5 GB after warm-up at 384x1280); with it the extra regions are freed.
+        self._run_options = ort.RunOptions()
+        self._run_options.add_run_config_entry("memory.enable_memory_arena_shrinkage", "cpu:0")
+        #: seconds of one warm-up inference at the network size (None before `warm_up`): the first estimate of
+        #: a request's run time, before any request has been timed
+        self.warmup_run_s: float | None = None
 
     @property
     def ort_session(self) -> ort.InferenceSession:
@@ -233,7 +240,8 @@ class DepthSession:
             raise ValueError(f"expected uint8 (N, H, W, 3), got {images_rgb.dtype} {images_rgb.shape}")
         if self.provider == OPENVINO_EP and len(images_rgb) != 1:  # compiled for N = 1
             return np.stack([self.predict(image) for image in images_rgb])
-        (disp_px,) = self._session.run([OUTPUT_NAME], {INPUT_NAME: np.ascontiguousarray(images_rgb)})
+        feeds = {INPUT_NAME: np.ascontiguousarray(images_rgb)}
+        (disp_px,) = self._session.run([OUTPUT_NAME], feeds, self._run_options)
         if disp_px.shape != images_rgb.shape[:3]:
             raise RuntimeError(
                 f"model returned {OUTPUT_NAME} of shape {disp_px.shape} for {images_rgb.shape}"
@@ -247,7 +255,9 @@ class DepthSession:
         image = rng.integers(0, 256, size=(self.info.net_height, self.info.net_width, 3), dtype=np.uint8)
         for _ in range(runs):
             self.predict(image)
-        return time.perf_counter() - start
+        elapsed = time.perf_counter() - start
+        self.warmup_run_s = elapsed / runs if runs else None
+        return elapsed
 
 
 def _candidates(provider: Provider) -> list[str]:
@@ -319,10 +329,11 @@ def load_session(path: Path, config: SessionConfig, warmup_runs: int = 0) -> Dep
     no provider could load and run it. Logs a warning when the model is untrained.
     """
     if not path.is_file():
-        raise ModelLoadError(f"model file not found: {path}")
+        raise ModelLoadError(f"model file not found: {path}", f"model file not found: {path.name}")
     threads = config.threads or available_cores()
     precision = resolve_precision(config.precision)
     failures: list[str] = []
+    short_failures: list[str] = []
     for provider in _candidates(config.provider):
         try:
             depth_session = _open(path, provider, threads, precision, config, warmup_runs)
@@ -330,6 +341,7 @@ def load_session(path: Path, config: SessionConfig, warmup_runs: int = 0) -> Dep
             raise
         except Exception as exc:  # onnxruntime raises its own exception types (Fail, InvalidProtobuf, ...)
             failures.append(f"{provider}: {exc}")
+            short_failures.append(f"{provider}: {type(exc).__name__}")
             log.warning("could not load %s with %s: %s", path, provider, exc)
             continue
         if not depth_session.info.trained:
@@ -338,4 +350,7 @@ def load_session(path: Path, config: SessionConfig, warmup_runs: int = 0) -> Dep
                 depth_session.info.model_id,
             )
         return depth_session
-    raise ModelLoadError(f"onnxruntime could not load {path}: {'; '.join(failures)}")
+    raise ModelLoadError(
+        f"onnxruntime could not load {path}: {'; '.join(failures)}",
+        f"onnxruntime could not load {path.name}: {'; '.join(short_failures)} (details in the server log)",
+    )

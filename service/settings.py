@@ -51,12 +51,40 @@ class Settings(BaseSettings):
     )
     max_pixels: Annotated[
         int, Field(gt=0, description="largest accepted image, width x height, read from its header")
-    ] = 40_000_000
-    max_concurrency: Annotated[int, Field(ge=1, description="inferences run at once on the one session")] = 1
+    ] = 12_000_000
+    max_output_bytes: Annotated[
+        int,
+        Field(gt=0, description="largest npy or json answer, bytes (413 past it; PNG answers are smaller)"),
+    ] = 64 * MIB
+    max_concurrency: Annotated[
+        int, Field(ge=1, description="images decoded, inferred and encoded at once on the one session")
+    ] = 1
     queue_size: Annotated[int, Field(ge=0, description="requests admitted beyond those running")] = 8
     timeout_s: Annotated[float, Field(gt=0, description="slot wait + inference limit (504), s")] = 30.0
     warmup_runs: Annotated[int, Field(ge=0, description="inferences at the network size before ready")] = 1
     shutdown_timeout_s: Annotated[
         float, Field(gt=0, description="on SIGTERM, how long in-flight requests may take to finish, s")
     ] = 30.0
+    max_connections: Annotated[
+        int,
+        Field(
+            ge=1,
+            description="open connections at most; past it a new one gets 503 and is closed "
+            "(lowered to fit the open-file limit)",
+        ),
+    ] = 256
+    keep_alive_timeout_s: Annotated[
+        int, Field(ge=1, description="an idle keep-alive connection is closed after this long, s")
+    ] = 5
+    header_timeout_s: Annotated[
+        float, Field(gt=0, description="a request's headers must arrive within this long (408), s")
+    ] = 10.0
+    body_timeout_s: Annotated[
+        float,
+        Field(gt=0, description="a request's body must arrive within this long of its headers (408), s"),
+    ] = 60.0
+    max_header_bytes: Annotated[
+        int, Field(ge=1024, description="largest request head (h11's limit), bytes")
+    ] = 16 * 1024
+    docs: Annotated[bool, Field(description="serve the Swagger UI at /docs and ReDoc at /redoc")] = True
     log_level: Literal["debug", "info", "warning", "error"] = "info"

@@ -275,9 +275,7 @@ def test_a_missing_model_is_reported_by_readyz(tmp_path: Path) -> None:
             time.sleep(0.02)
         response = broken.get("/readyz")
         assert response.status_code == 503
-        assert (
-            response.json()["detail"] == f"model not loaded: model file not found: {tmp_path / 'absent.onnx'}"
-        )
+        assert response.json()["detail"] == "model not loaded: model file not found: absent.onnx"
         assert broken.get("/healthz").status_code == 200
 
 

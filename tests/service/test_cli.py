@@ -22,7 +22,7 @@ def test_flags_override_the_environment(monkeypatch: pytest.MonkeyPatch) -> None
     assert settings.queue_size == 5  # environment kept where no flag is given
     assert settings.model_path == Path("/x/m.onnx") and settings.threads == 3
     assert settings.openvino_options == {"precision": "ACCURACY"}
-    assert settings.max_upload_bytes == 20 * 1024 * 1024 and settings.max_pixels == 40_000_000
+    assert settings.max_upload_bytes == 20 * 1024 * 1024 and settings.max_pixels == 12_000_000
 
 
 def test_defaults_without_environment_or_flags(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -225,9 +225,7 @@ def test_environment_settings_and_a_missing_model(tmp_path: Path) -> None:
         deadline = time.monotonic() + 10
         while "not found" not in response.json()["detail"] and time.monotonic() < deadline:
             response = httpx.get(f"{proc.base_url}/readyz")
-        assert (
-            response.json()["detail"] == f"model not loaded: model file not found: {tmp_path / 'none.onnx'}"
-        )
+        assert response.json()["detail"] == "model not loaded: model file not found: none.onnx"
         depth = httpx.post(f"{proc.base_url}/v1/depth", content=b"x")
         assert depth.status_code == 503 and "not found" in depth.json()["detail"]
     finally:
