@@ -1,0 +1,67 @@
+"""Schemathesis against the live `mrm-serve`'s own OpenAPI document: no 5xx, and every answer conforms.
+
+Bounded: at most 30 examples per operation and no shrinking, so the whole run takes well under a minute.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import schemathesis
+from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import strategies as st
+from schemathesis import APIOperation
+from schemathesis.checks import not_a_server_error
+from schemathesis.specs.openapi.checks import content_type_conformance, response_schema_conformance
+
+from tests.service.conftest import ServerProcess, start_server
+
+
+@pytest.fixture(scope="module")
+def live_server(tmp_path_factory: pytest.TempPathFactory, model_path: Path) -> Iterator[ServerProcess]:
+    proc = start_server(
+        tmp_path_factory.mktemp("schema"),
+        "--model",
+        str(model_path),
+        "--provider",
+        "cpu",
+        "--threads",
+        "1",
+        "--queue-size",
+        "32",
+    )
+    try:
+        proc.wait_until("/readyz", 200)
+        yield proc
+    finally:
+        proc.stop()
+
+
+@settings(
+    max_examples=30,
+    deadline=None,
+    phases=[Phase.explicit, Phase.generate],
+    suppress_health_check=list(HealthCheck),
+)
+@given(data=st.data())
+def _check_operation(data: st.DataObject, operation: APIOperation, base_url: str) -> None:
+    case = data.draw(operation.as_strategy())
+    case.call_and_validate(
+        base_url=base_url,
+        checks=[not_a_server_error, response_schema_conformance, content_type_conformance],
+        timeout=30,
+    )
+
+
+def test_the_live_api_conforms_to_its_schema(live_server: ServerProcess) -> None:
+    schema = schemathesis.openapi.from_url(f"{live_server.base_url}/openapi.json")
+    operations = [result.ok() for result in schema.get_all_operations()]
+    assert {operation.path for operation in operations} >= {"/v1/depth", "/v1/model", "/readyz"}
+    start = time.monotonic()
+    for operation in operations:
+        _check_operation(operation=operation, base_url=live_server.base_url)
+    assert time.monotonic() - start < 60
+    assert "Traceback" not in live_server.log()
