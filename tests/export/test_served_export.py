@@ -15,6 +15,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import httpx
 import numpy as np
 import onnxruntime as ort
 import pytest
@@ -26,6 +27,8 @@ from service.session import CPU_EP, OPENVINO_EP, SessionConfig, load_session
 from service.settings import Settings
 from tests.conftest import KITTI_LEFT
 from tests.export.test_onnx_export import write_he_checkpoint
+from tests.service.conftest import start_server
+from tests.service.live import png_bytes
 
 NET_SIZE = (64, 128)
 EXPORT = Path(sys.executable).with_name("mrm-export")
@@ -101,3 +104,39 @@ def test_depth_route_serves_the_export(client: TestClient, reference: np.ndarray
     np.testing.assert_allclose(
         decoded, np.rint(np.clip(reference, 0, 255.99) * 256) / 256, atol=1 / 256 + 1e-9
     )
+
+
+def test_memory_is_handed_back_after_a_large_image(tmp_path: Path, exported: Path) -> None:
+    """A real network (the tiny stand-in graph of tests/service allocates differently): after a 12 Mpx image the
+    server's RSS falls back near where it was (arena shrinkage + malloc_trim on the CPU provider)."""
+    proc = start_server(tmp_path, "--model", str(exported), "--provider", "cpu", "--threads", "1")
+    try:
+        proc.wait_until("/readyz", 200)
+        httpx.post(f"{proc.base_url}/v1/depth", content=png_bytes(640, 480), timeout=60)
+        before = _rss_mib(proc.process.pid)
+        response = httpx.post(f"{proc.base_url}/v1/depth", content=png_bytes(4000, 3000), timeout=120)
+        assert response.status_code == 200
+        peak, after = _hwm_mib(proc.process.pid), _rss_mib(proc.process.pid)
+    finally:
+        proc.stop()
+    # 12 Mpx took ~20 bytes/px at its peak; what stays afterwards is a small fraction of that.
+    assert peak - before > 100, (before, peak, after)
+    assert after - before < 0.25 * (peak - before), (before, peak, after)
+
+
+def _status_field(pid: int, field: str) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) / 1024
+    raise AssertionError(field)
+
+
+def _rss_mib(pid: int) -> float:
+    return _status_field(pid, "VmRSS")
+
+
+def _hwm_mib(pid: int) -> float:
+    return _status_field(pid, "VmHWM")
+
+
+# 2. connections: header, body and keep-alive timeouts; a cap with a clean refusal; no log flood

@@ -139,40 +139,6 @@ def test_png_answers_are_not_capped_by_max_output_bytes(client: TestClient) -> N
     assert response.status_code == 200
 
 
-def test_memory_is_handed_back_after_a_large_image(tmp_path: Path, model_path: Path) -> None:
-    proc = start_server(tmp_path, "--model", str(model_path), "--provider", "cpu", "--threads", "1")
-    try:
-        proc.wait_until("/readyz", 200)
-        httpx.post(f"{proc.base_url}/v1/depth", content=png_bytes(640, 480), timeout=60)
-        before = _rss_mib(proc.process.pid)
-        response = httpx.post(f"{proc.base_url}/v1/depth", content=png_bytes(4000, 3000), timeout=120)
-        assert response.status_code == 200
-        peak, after = _hwm_mib(proc.process.pid), _rss_mib(proc.process.pid)
-    finally:
-        proc.stop()
-    # 12 Mpx took ~20 bytes/px at its peak; what stays afterwards is a small fraction of that.
-    assert peak - before > 100, (before, peak, after)
-    assert after - before < 0.25 * (peak - before), (before, peak, after)
-
-
-def _status_field(pid: int, field: str) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith(field + ":"):
-            return int(line.split()[1]) / 1024
-    raise AssertionError(field)
-
-
-def _rss_mib(pid: int) -> float:
-    return _status_field(pid, "VmRSS")
-
-
-def _hwm_mib(pid: int) -> float:
-    return _status_field(pid, "VmHWM")
-
-
-# 2. connections: header, body and keep-alive timeouts; a cap with a clean refusal; no log flood
-
-
 def test_a_slowloris_client_is_answered_408_and_closed(guarded: ServerProcess) -> None:
     port = int(guarded.base_url.rsplit(":", 1)[1])
     sockets = [raw_request(port, "POST /v1/depth HTTP/1.1\nHost: x\n") for _ in range(5)]
