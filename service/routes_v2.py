@@ -10,7 +10,9 @@ path, the body limit's early 413, a validation error).
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Callable, Coroutine
+from dataclasses import dataclass
 from functools import partial
 from typing import Any
 
@@ -18,18 +20,21 @@ import numpy as np
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
-from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service import v2
 from service.deps import ServiceState, get_session, get_state
 from service.errors import (
+    BodyTimeoutError,
     BodyTooLargeError,
+    ClientDisconnectedError,
     InferenceTimeoutError,
     ModelNotReadyError,
+    OutputTooLargeError,
     QueueFullError,
     ServiceError,
 )
+from service.handlers import CLIENT_CLOSED_REQUEST
 from service.quantity import default_focal_px, to_quantity
 from service.session import DepthSession, ModelInfo
 
@@ -38,6 +43,9 @@ SERVER_VERSION = "0.1.0"
 _STATUS: dict[type[ServiceError], int] = {
     v2.UnknownModelError: 404,
     BodyTooLargeError: 413,
+    OutputTooLargeError: 413,
+    BodyTimeoutError: 408,
+    ClientDisconnectedError: CLIENT_CLOSED_REQUEST,
     ModelNotReadyError: 503,
     QueueFullError: 503,
     InferenceTimeoutError: 504,
@@ -75,7 +83,7 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
     for status, description in {
         400: "malformed request, wrong input name, datatype or shape, unusable or oversized image",
         404: "not this server's model or version",
-        413: "body over max_upload_bytes",
+        413: "body over max_upload_bytes, or outputs over max_output_bytes",
         503: "model not ready, or queue full (see Retry-After)",
         504: "inference took longer than timeout_s",
     }.items()
@@ -217,34 +225,64 @@ def _response_parameters(info: ModelInfo, focal_px: float, run_s: float) -> dict
     return parameters
 
 
+#: Bytes per value of a JSON-encoded float32 output ("-12.345678, "): the estimate the output cap is checked on.
+JSON_BYTES_PER_VALUE = 16
+
+
+@dataclass(frozen=True)
+class _Job:
+    body: bytes
+    header_length: str | None
+    max_pixels: int
+    max_output_bytes: int
+
+
+def _check_output_size(parsed: v2.ParsedRequest, max_output_bytes: int) -> None:
+    """Refuse (413) before inference what the encoded answer would make larger than `max_output_bytes`."""
+    pixels = parsed.image.shape[0] * parsed.image.shape[1]
+    size = sum(pixels * (4 if out.binary else JSON_BYTES_PER_VALUE) for out in parsed.outputs)
+    if size > max_output_bytes:
+        raise OutputTooLargeError(
+            f"the outputs for a {parsed.image.shape[1]}x{parsed.image.shape[0]} image are about {size} bytes, "
+            f"over max_output_bytes={max_output_bytes}: ask for binary_data outputs, or send a smaller image"
+        )
+
+
+def _process(job: _Job, session: DepthSession) -> tuple[v2.EncodedResponse, float]:
+    """Parse and decode, infer, encode (blocking; runs in the inference slot, as /v1's decode-infer-encode)."""
+    parsed = v2.parse_request(job.body, job.header_length, max_pixels=job.max_pixels)
+    _check_output_size(parsed, job.max_output_bytes)
+    start = time.perf_counter()
+    disp_px = session.predict(parsed.image)
+    run_s = time.perf_counter() - start
+    info = session.info
+    width = parsed.image.shape[1]
+    focal = (
+        parsed.focal_px if parsed.focal_px is not None else default_focal_px(info.train_focal_ratio, width)
+    )
+    encoded = v2.encode_response(
+        _maps(disp_px, parsed, focal, info.train_baseline_m),
+        model_version=info.version,
+        request_id=parsed.request_id,
+        parameters=_response_parameters(info, focal, run_s),
+    )
+    return encoded, run_s
+
+
 async def _infer(request: Request, model_name: str, model_version: str | None) -> Response:
     state = get_state(request)
     session = _served(state, model_name, model_version)
-    body = await request.body()
-    header_length = request.headers.get(v2.HEADER_LENGTH)
+    settings = state.settings
     async with state.limiter.admit():
-        parsed = await run_in_threadpool(
-            partial(v2.parse_request, body, header_length, max_pixels=state.settings.max_pixels)
+        job = _Job(
+            await request.body(),
+            request.headers.get(v2.HEADER_LENGTH),
+            settings.max_pixels,
+            settings.max_output_bytes,
         )
-        result = await state.limiter.run(partial(session.predict, parsed.image))
-        state.metrics.inference_latency.observe(result.run_s)
-        info = session.info
-        width = parsed.image.shape[1]
-        focal = (
-            parsed.focal_px
-            if parsed.focal_px is not None
-            else default_focal_px(info.train_focal_ratio, width)
-        )
-        maps = await run_in_threadpool(_maps, result.value, parsed, focal, info.train_baseline_m)
-        encoded = await run_in_threadpool(
-            partial(
-                v2.encode_response,
-                maps,
-                model_version=info.version,
-                request_id=parsed.request_id,
-                parameters=_response_parameters(info, focal, result.run_s),
-            )
-        )
+        result = await state.limiter.run(partial(_process, job, session), request.is_disconnected)
+    encoded, run_s = result.value
+    state.metrics.inference_latency.observe(run_s)
     return Response(encoded.body, media_type=encoded.media_type, headers=encoded.headers)
 
 

@@ -263,15 +263,37 @@ def test_a_burst_gets_200_or_503_with_retry_after(v2_server: ServerProcess) -> N
             assert response.json()["outputs"][0]["shape"] == [1, 375, 1242]
 
 
-def test_inference_over_timeout_is_504_in_v2(tmp_path: Path, model_path: Path, crop_rgb: np.ndarray) -> None:
+def test_inference_over_timeout_is_504_in_v2(tmp_path: Path, model_path: Path, kitti_rgb: np.ndarray) -> None:
     proc = start_server(tmp_path, "--model", str(model_path), "--provider", "cpu", "--timeout-s", "0.001")
     try:
         proc.wait_until("/readyz", 200)
         with triton.InferenceServerClient(proc.base_url.removeprefix("http://")) as slow:
             with pytest.raises(InferenceServerException) as timeout:
-                slow.infer(MODEL, [_input("image", crop_rgb, True)])
+                slow.infer(MODEL, [_input("image", kitti_rgb, True)])  # the full frame: over 1 ms
             assert timeout.value.status() == "504" and "timeout_s=0.001" in timeout.value.message()
             assert slow.is_server_ready()
+    finally:
+        proc.stop()
+
+
+def test_outputs_over_max_output_bytes_are_413_and_binary_outputs_fit(
+    tmp_path: Path, model_path: Path, crop_rgb: np.ndarray
+) -> None:
+    """96x160 px as JSON numbers is ~246 KB (16 bytes a value) over a 100 KB cap: refused before inference;
+    the same map as binary data (61 KB) passes."""
+    proc = start_server(
+        tmp_path, "--model", str(model_path), "--provider", "cpu", env={"MRM_MAX_OUTPUT_BYTES": "100000"}
+    )
+    try:
+        proc.wait_until("/readyz", 200)
+        with triton.InferenceServerClient(proc.base_url.removeprefix("http://")) as capped:
+            as_json = [triton.InferRequestedOutput("disparity", binary_data=False)]
+            with pytest.raises(InferenceServerException) as refused:
+                capped.infer(MODEL, [_input("image", crop_rgb, True)], outputs=as_json)
+            assert refused.value.status() == "413" and "max_output_bytes=100000" in refused.value.message()
+            binary = [triton.InferRequestedOutput("disparity", binary_data=True)]
+            answer = capped.infer(MODEL, [_input("image", crop_rgb, True)], outputs=binary)
+            assert answer.as_numpy("disparity").shape == (1, *crop_rgb.shape[:2])
     finally:
         proc.stop()
 
