@@ -84,11 +84,13 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
         400: "malformed request, wrong input name, datatype or shape, unusable or oversized image",
         404: "not this server's model or version",
         413: "body over max_upload_bytes, or outputs over max_output_bytes",
+        422: "request validation failed (the path or query parameters)",
         503: "model not ready, or queue full (see Retry-After)",
         504: "inference took longer than timeout_s",
     }.items()
 }
-_NOT_READY: dict[int | str, dict[str, Any]] = {503: _ERRORS[503], 404: _ERRORS[404]}
+#: 422 replaces FastAPI's own validation schema: under /v2 every error body is {"error": "..."}.
+_NOT_READY: dict[int | str, dict[str, Any]] = {503: _ERRORS[503], 404: _ERRORS[404], 422: _ERRORS[422]}
 
 
 def _served(state: ServiceState, model_name: str, model_version: str | None) -> DepthSession:
@@ -115,7 +117,8 @@ async def server_live() -> Response:
 
 @router.get(
     "/health/ready",
-    summary="Server ready: 200 once the model is loaded and warmed up",
+    summary="Server ready: 200 (empty body) once the model is loaded and warmed up",
+    response_class=Response,
     responses={503: _ERRORS[503]},
 )
 async def server_ready(request: Request) -> Response:
@@ -123,14 +126,22 @@ async def server_ready(request: Request) -> Response:
     return Response()
 
 
-@router.get("/models/{model_name}/ready", summary="Model ready", responses=_NOT_READY)
+@router.get(
+    "/models/{model_name}/ready",
+    summary="Model ready: 200, empty body",
+    response_class=Response,
+    responses=_NOT_READY,
+)
 async def model_ready(request: Request, model_name: str) -> Response:
     _served(get_state(request), model_name, None)
     return Response()
 
 
 @router.get(
-    "/models/{model_name}/versions/{model_version}/ready", summary="Model version ready", responses=_NOT_READY
+    "/models/{model_name}/versions/{model_version}/ready",
+    summary="Model version ready: 200, empty body",
+    response_class=Response,
+    responses=_NOT_READY,
 )
 async def model_version_ready(request: Request, model_name: str, model_version: str) -> Response:
     _served(get_state(request), model_name, model_version)

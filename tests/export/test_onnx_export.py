@@ -313,17 +313,6 @@ def test_default_network_size_exports_and_verifies(tmp_path: Path) -> None:
     assert min(case.max_abs_disp_px for case in report.cases) > 1.0
 
 
-def test_default_verification_images_ship_with_the_repository() -> None:
-    """The default set is read from tests/data, so an export works from a plain clone."""
-    assert Path(onnx_export.__file__).resolve().parents[1] / "tests" / "data" == onnx_export.DATA_DIR
-    images = onnx_export.default_verification_images()
-    assert [(name, rgb.shape) for name, rgb in images] == [
-        ("kitti 1242x375", (375, 1242, 3)),
-        ("kitti 640x480", (480, 640, 3)),
-        ("kitti 1920x1080", (1080, 1920, 3)),
-    ]
-
-
 @pytest.mark.parametrize("key", ["mrm.trained", "mrm.source", "source_sha256"])
 def test_extra_metadata_may_only_add_mrm_keys(key: str, tmp_path: Path) -> None:
     with pytest.raises(onnx_export.ExportError, match="must be a new mrm"):

@@ -480,5 +480,7 @@ def test_the_detail_of_every_documented_error_is_a_string(client: TestClient) ->
                 if status.startswith(("4", "5")):
                     ref = response["content"]["application/json"]["schema"]["$ref"]
                     model = schema["components"]["schemas"][ref.rsplit("/", 1)[1]]
-                    assert model["properties"]["detail"]["type"] == "string", (path, status)
+                    # the Open Inference Protocol's own error object is {"error": "..."}
+                    key = "error" if path.startswith("/v2") else "detail"
+                    assert model["properties"][key]["type"] == "string", (path, status)
     assert isinstance(json.loads(client.post("/v1/depth?quantity=x", content=b"").text)["detail"], str)
