@@ -22,6 +22,7 @@ from service.guard import ResponseGuardMiddleware
 from service.handlers import install_exception_handlers
 from service.inference import InferenceLimiter
 from service.metrics import MetricsMiddleware, ServiceMetrics
+from service.page import install_page
 from service.request_id import RequestIdMiddleware
 from service.session import DepthSession, SessionConfig, load_session
 from service.settings import Settings
@@ -97,6 +98,7 @@ def create_app(
     app.include_router(routes_v2.router)
     if settings.docs:
         install_docs(app)
+    install_page(app)
     # Added last = outermost: metrics see every answer, including the body limit's early 413 and the
     # guard's 503 for requests cancelled at shutdown.
     app.add_middleware(
