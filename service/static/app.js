@@ -15,6 +15,12 @@ const MAGMA = [
   [18.65570506591883, -11.48977351997711, -5.601961508734096],
 ];
 
+// three.js blends in linear light: the image's sRGB bytes go through this table first.
+const SRGB_TO_LINEAR = Float32Array.from({ length: 256 }, (_, i) => {
+  const c = i / 255;
+  return c <= 0.04045 ? c / 12.92 : ((c + 0.055) / 1.055) ** 2.4;
+});
+
 const state = { image: null, result: null, offered: { formats: [], quantities: [] }, webcam: null };
 
 function magma(t) {
@@ -170,7 +176,7 @@ function drawColorBar(result) {
   $("bar-unit").textContent = `${result.quantity} (${result.unit})`;
 }
 
-const cloud = { renderer: null, scene: null, camera: null, pivot: null, points: null, drag: null };
+const cloud = { renderer: null, scene: null, camera: null, pivot: null, points: null, drag: null, spacing: null };
 
 function initCloud() {
   const host = $("cloud");
@@ -200,8 +206,8 @@ function initCloud() {
 
 function rotateCloud(event) {
   if (!cloud.drag) return;
-  cloud.pivot.rotation.y += (event.clientX - cloud.drag.x) * 0.01;
-  cloud.pivot.rotation.x += (event.clientY - cloud.drag.y) * 0.01;
+  cloud.pivot.rotation.y += (event.clientX - cloud.drag.x) * 0.005;
+  cloud.pivot.rotation.x += (event.clientY - cloud.drag.y) * 0.005;
   cloud.drag = { x: event.clientX, y: event.clientY };
   renderCloud();
 }
@@ -219,6 +225,10 @@ function renderCloud() {
   cloud.renderer.setSize(width, height);
   cloud.camera.aspect = width / height;
   cloud.camera.updateProjectionMatrix();
+  if (cloud.points) {
+    // Screen pixels, not world units: points this far apart on screen leave no gaps at any depth.
+    cloud.points.material.size = (1.6 * cloud.spacing.stride * height) / cloud.spacing.imageHeight;
+  }
   cloud.renderer.render(cloud.scene, cloud.camera);
 }
 
@@ -241,7 +251,7 @@ function cloudPoints(result, colours) {
       const z = depthAt(result, result.values[i]);
       if (!Number.isFinite(z)) continue;
       positions.push(((u - cx) * z) / f, (-(v - cy) * z) / f, -z);
-      rgb.push(colours[4 * i] / 255, colours[4 * i + 1] / 255, colours[4 * i + 2] / 255);
+      rgb.push(SRGB_TO_LINEAR[colours[4 * i]], SRGB_TO_LINEAR[colours[4 * i + 1]], SRGB_TO_LINEAR[colours[4 * i + 2]]);
     }
   }
   return { positions, rgb, stride };
@@ -272,8 +282,9 @@ function drawCloud(result, colours) {
     cloud.pivot.remove(cloud.points);
     cloud.points.geometry.dispose();
   }
-  const size = (1.5 * stride * median) / result.focalPx; // about one sample apart at the median depth
-  cloud.points = new THREE.Points(geometry, new THREE.PointsMaterial({ size, vertexColors: true }));
+  const material = new THREE.PointsMaterial({ vertexColors: true, sizeAttenuation: false });
+  cloud.points = new THREE.Points(geometry, material);
+  cloud.spacing = { stride, imageHeight: result.height };
   cloud.pivot.add(cloud.points);
   // Start where the camera stood: the pivot (the median depth) straight ahead, the image's field of view.
   cloud.camera.fov = (2 * Math.atan(result.height / 2 / result.focalPx) * 180) / Math.PI;
