@@ -280,3 +280,17 @@ def test_page_webcam_frames_per_second(page: tuple[Any, ConsoleErrors]) -> None:
     tab.click("#webcam")
     assert tab.inner_text("#webcam") == "Start webcam"
     assert errors.messages == []
+
+
+def test_page_shows_the_servers_reason_for_a_bad_upload(
+    page: tuple[Any, ConsoleErrors], tmp_path: Path
+) -> None:
+    tab, errors = page
+    not_an_image = tmp_path / "notes.png"
+    not_an_image.write_text("<script>alert(1)</script> not an image")
+    tab.set_input_files("#file", str(not_an_image))
+    tab.wait_for_selector("body[data-state=failed]", state="attached", timeout=TIMEOUT_MS)
+    assert "415" in tab.inner_text("#error") and "not an image" in tab.inner_text("#error")
+    assert tab.is_hidden("#result")
+    # The browser's own network log line for the 415, and nothing else (no exception, no CSP violation).
+    assert all("status of 415" in message for message in errors.messages), errors.messages
