@@ -9,6 +9,7 @@ import base64
 import io
 import json
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from enum import Enum
 
@@ -22,6 +23,7 @@ from service.errors import (
     ImageTooSmallError,
     UnsupportedImageError,
 )
+from service.pointcloud import max_ply_bytes
 from service.quantity import Quantity
 
 # Pillow's JPEG opener also covers multi-picture (MPO) JPEGs from phones.
@@ -49,12 +51,14 @@ _MAGMA_COEFFS = np.array(
 
 
 class OutputFormat(str, Enum):
-    """How a map is encoded: 16-bit PNG (x256), float32 .npy, JSON (stats + base64 float32), magma preview."""
+    """How a map is encoded: 16-bit PNG (x256), float32 .npy, JSON (stats + base64 float32), magma preview, or
+    a binary PLY point cloud (`service.pointcloud`: needs the image too, so not an `encode_map` format)."""
 
     PNG = "png"
     NPY = "npy"
     JSON = "json"
     COLORMAP = "colormap"
+    PLY = "ply"
 
 
 @dataclass(frozen=True)
@@ -132,17 +136,27 @@ def _to_rgb(image: Image.Image) -> np.ndarray:
     return np.ascontiguousarray(np.asarray(rgb, dtype=np.uint8))
 
 
-def encode_map(values: np.ndarray, fmt: OutputFormat, quantity: Quantity) -> EncodedMap:
-    """Encode an (H, W) float map of `quantity` (non-positive or non-finite = invalid) as `fmt`."""
+def encode_map(
+    values: np.ndarray,
+    fmt: OutputFormat,
+    quantity: Quantity,
+    summary: Mapping[str, float | None] | None = None,
+) -> EncodedMap:
+    """Encode an (H, W) float map of `quantity` (non-positive or non-finite = invalid) as `fmt`.
+
+    `summary`: extra top-level fields of the JSON format (ignored by the others). ValueError for `PLY`.
+    """
     if values.ndim != 2:
         raise ValueError(f"expected an (H, W) map, got shape {values.shape}")
+    if fmt is OutputFormat.PLY:
+        raise ValueError("format=ply needs the image as well: see service.pointcloud")
     values = np.asarray(values, dtype=np.float32)
     if fmt is OutputFormat.PNG:
         return EncodedMap(encode_png16(values), "image/png", ".png")
     if fmt is OutputFormat.NPY:
         return EncodedMap(encode_npy(values), "application/x-npy", ".npy")
     if fmt is OutputFormat.JSON:
-        return EncodedMap(encode_json(values, quantity), "application/json", ".json")
+        return EncodedMap(encode_json(values, quantity, summary), "application/json", ".json")
     return EncodedMap(encode_colormap(values), "image/png", ".png")
 
 
@@ -179,8 +193,11 @@ def map_stats(values: np.ndarray) -> dict[str, float | None]:
     }
 
 
-def encode_json(values: np.ndarray, quantity: Quantity) -> bytes:
-    """JSON: quantity, unit, shape, stats, and the data as base64 little-endian float32, row-major (H, W).
+def encode_json(
+    values: np.ndarray, quantity: Quantity, summary: Mapping[str, float | None] | None = None
+) -> bytes:
+    """JSON: quantity, unit, shape, stats, the `summary` fields (e.g. `uncertainty_px_mean`), and the data as
+    base64 little-endian float32, row-major (H, W).
 
     The base64 text is spliced in as bytes rather than through `json.dumps`: the same document, without
     three more copies of the largest part of it in memory.
@@ -195,6 +212,7 @@ def encode_json(values: np.ndarray, quantity: Quantity) -> bytes:
         "byte_order": "little",
         "layout": "row-major (height, width)",
         "stats": map_stats(values),
+        **(summary or {}),
     }
     head = json.dumps(document)[:-1].encode("utf-8")
     data = base64.b64encode(np.ascontiguousarray(values, dtype="<f4").data)
@@ -202,8 +220,10 @@ def encode_json(values: np.ndarray, quantity: Quantity) -> bytes:
 
 
 def encoded_size(fmt: OutputFormat, height: int, width: int) -> int | None:
-    """Bytes an (H, W) map takes as `fmt`: exact for npy, an upper bound for json, None for the PNG formats
-    (compressed: no fixed size, at most a few bytes per pixel)."""
+    """Bytes an (H, W) map takes as `fmt`: exact for npy, an upper bound for json and ply (every pixel a point),
+    None for the PNG formats (compressed: no fixed size, at most a few bytes per pixel)."""
+    if fmt is OutputFormat.PLY:
+        return max_ply_bytes(height, width)
     if fmt is OutputFormat.NPY:
         return _NPY_HEADER_BYTES + 4 * height * width
     if fmt is OutputFormat.JSON:

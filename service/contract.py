@@ -1,7 +1,9 @@
 """The ONNX model contract between `export` (which writes the model) and `service` (which runs it); stdlib only.
 
 Graph: exactly one input `image` uint8 (N, H, W, 3) RGB and an output `disparity` float32 (N, H, W) in pixels of
-the input image; N, H and W are dynamic (`DYNAMIC_AXES`); every pre- and post-processing step is in the graph.
+the input image; optionally a second output `uncertainty` float32 (N, H, W), also in pixels of the input image
+(an export with flip has it, a `--no-flip` export has none: it is the disagreement of the two passes, see
+`export.wrapper`); N, H and W are dynamic (`DYNAMIC_AXES`); every pre- and post-processing step is in the graph.
 Metadata: the string `metadata_props` of `REQUIRED_METADATA` (`mrm.*`), read by `parse_metadata` into
 `ModelInfo`; `mrm.source` and `mrm.quantization` are optional free text.
 
@@ -18,12 +20,17 @@ from typing import Any
 
 INPUT_NAME = "image"
 OUTPUT_NAME = "disparity"
+UNCERTAINTY_NAME = "uncertainty"
 #: onnxruntime's type strings (`NodeArg.type`) of the input and the output.
 INPUT_TYPE = "tensor(uint8)"
 OUTPUT_TYPE = "tensor(float)"
 #: The dynamic axes of both tensors and their symbols; the input's last axis is the 3 RGB channels.
 DYNAMIC_AXES: Mapping[str, Mapping[int, str]] = MappingProxyType(
-    {INPUT_NAME: {0: "N", 1: "H", 2: "W"}, OUTPUT_NAME: {0: "N", 1: "H", 2: "W"}}
+    {
+        INPUT_NAME: {0: "N", 1: "H", 2: "W"},
+        OUTPUT_NAME: {0: "N", 1: "H", 2: "W"},
+        UNCERTAINTY_NAME: {0: "N", 1: "H", 2: "W"},
+    }
 )
 CHANNELS = 3
 
@@ -100,10 +107,11 @@ def tensor_specs(node_args: Iterable[Any]) -> list[TensorSpec]:
     return [TensorSpec(arg.name, arg.type, tuple(arg.shape)) for arg in node_args]
 
 
-#: name -> (type, rank, layout in words) of the two tensors of the contract.
+#: name -> (type, rank, layout in words) of the tensors of the contract.
 _LAYOUTS = {
     INPUT_NAME: (INPUT_TYPE, 4, "uint8 (N, H, W, 3)"),
     OUTPUT_NAME: (OUTPUT_TYPE, 3, "float32 (N, H, W)"),
+    UNCERTAINTY_NAME: (OUTPUT_TYPE, 3, "float32 (N, H, W)"),
 }
 
 
@@ -118,7 +126,8 @@ def _check_tensor(kind: str, spec: TensorSpec) -> None:
 
 
 def check_io(inputs: Sequence[TensorSpec], outputs: Sequence[TensorSpec]) -> None:
-    """ContractError unless there is exactly the one `image` input and a `disparity` output of the contract."""
+    """ContractError unless there is exactly the one `image` input and a `disparity` output of the contract,
+    and the `uncertainty` output, where there is one, has the contract's layout too."""
     by_name = {spec.name: spec for spec in outputs}
     if len(inputs) != 1 or inputs[0].name != INPUT_NAME:
         raise ContractError(
@@ -128,6 +137,13 @@ def check_io(inputs: Sequence[TensorSpec], outputs: Sequence[TensorSpec]) -> Non
         raise ContractError(f"model outputs are {sorted(by_name)}; expected {OUTPUT_NAME!r}")
     _check_tensor("input", inputs[0])
     _check_tensor("output", by_name[OUTPUT_NAME])
+    if UNCERTAINTY_NAME in by_name:
+        _check_tensor("output", by_name[UNCERTAINTY_NAME])
+
+
+def has_uncertainty(outputs: Sequence[TensorSpec]) -> bool:
+    """Whether a graph (that passed `check_io`) has the optional `uncertainty` output."""
+    return any(spec.name == UNCERTAINTY_NAME for spec in outputs)
 
 
 def format_bool(value: bool) -> str:

@@ -58,6 +58,11 @@ class BadRequestError(ServiceError):
     """A well-formed HTTP request the service cannot use (missing multipart field, wrong content type)."""
 
 
+class UnsupportedParameterError(ServiceError):
+    """Valid parameters that do not go together, or that this model cannot answer (uncertainty of a model
+    exported without flip, a point cloud of the uncertainty)."""
+
+
 class UnsupportedContentTypeError(ServiceError):
     """The request's Content-Type is neither `image/*` nor `multipart/form-data`."""
 

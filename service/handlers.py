@@ -30,6 +30,7 @@ from service.errors import (
     ServiceError,
     UnsupportedContentTypeError,
     UnsupportedImageError,
+    UnsupportedParameterError,
 )
 
 log = logging.getLogger(__name__)
@@ -50,6 +51,7 @@ STATUS_CODES: dict[type[ServiceError], int] = {
     BodyTimeoutError: 408,
     ClientDisconnectedError: CLIENT_CLOSED_REQUEST,
     ImageTooSmallError: 422,
+    UnsupportedParameterError: 422,
     QueueFullError: 503,
     ModelNotReadyError: 503,
     InferenceTimeoutError: 504,

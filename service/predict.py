@@ -1,7 +1,7 @@
 """`mrm-predict`: run the ONNX model on image files, folders or globs, offline, with the service's codec.
 
 Each input `DIR/name.ext` gives `OUTPUT_DIR/name_<quantity>.<png|npy|json>` (`..._colormap.png` for the
-preview), written atomically. A file that cannot be read or decoded is reported on stderr and skipped; the
+preview, `name_points.ply` for a point cloud), written atomically. A file that cannot be read or decoded is reported on stderr and skipped; the
 exit status is 1 if any input failed, 0 otherwise.
 """
 
@@ -19,10 +19,12 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from service.answer import Camera, MapRequest, check_request, predict_maps, render
 from service.cli_common import OneLineArgumentParser, fail, setup_logging
-from service.codec import OutputFormat, decode_image, encode_map
-from service.errors import ImageError, ModelLoadError
-from service.quantity import Quantity, default_focal_px, to_quantity
+from service.codec import OutputFormat, decode_image
+from service.errors import ImageError, ModelLoadError, UnsupportedParameterError
+from service.pointcloud import DEFAULT_MAX_DEPTH_M, Intrinsics, check_camera
+from service.quantity import Quantity
 from service.session import DepthSession, SessionConfig, load_session
 from service.settings import Settings
 
@@ -36,9 +38,7 @@ log = logging.getLogger(__name__)
 class PredictOptions:
     """What to compute for every image and how to store it."""
 
-    quantity: Quantity
-    output_format: OutputFormat
-    focal_px: float | None
+    request: MapRequest
     max_pixels: int
 
 
@@ -54,17 +54,26 @@ def build_parser() -> argparse.ArgumentParser:
         "--quantity",
         choices=[q.value for q in Quantity],
         default=Quantity.DISPARITY.value,
-        help="disparity (px of the input image, default) or depth (m)",
+        help="disparity (px of the input image, default), depth (m) or uncertainty (px)",
     )
     parser.add_argument(
         "--format",
         dest="output_format",
         choices=[f.value for f in OutputFormat],
         default=OutputFormat.PNG.value,
-        help="png: 16-bit, value x 256 (default); npy: float32; json; colormap: magma preview",
+        help="png: 16-bit, value x 256 (default); npy: float32; json; colormap: magma preview; "
+        "ply: point cloud",
     )
     parser.add_argument(
         "--focal-px", type=float, help="focal length for depth (default: training ratio x width)"
+    )
+    for name, default in (("fx", "--focal-px"), ("fy", "fx"), ("cx", "W / 2"), ("cy", "H / 2")):
+        parser.add_argument(f"--{name}", type=float, help=f"ply: {name} in px (default {default})")
+    parser.add_argument(
+        "--max-depth",
+        type=float,
+        default=DEFAULT_MAX_DEPTH_M,
+        help=f"ply: leave out points farther than this, metres (default {DEFAULT_MAX_DEPTH_M:g})",
     )
     parser.add_argument(
         "--provider", choices=("auto", "cpu", "openvino"), default="auto", help="(default auto)"
@@ -100,8 +109,11 @@ def expand_inputs(patterns: Iterable[str]) -> tuple[list[Path], list[str]]:
 
 
 def output_name(source: Path, options: PredictOptions, extension: str) -> str:
-    suffix = "_colormap" if options.output_format is OutputFormat.COLORMAP else ""
-    return f"{source.stem}_{options.quantity.value}{suffix}{extension}"
+    request = options.request
+    if request.fmt is OutputFormat.PLY:
+        return f"{source.stem}_points{extension}"
+    suffix = "_colormap" if request.fmt is OutputFormat.COLORMAP else ""
+    return f"{source.stem}_{request.quantity.value}{suffix}{extension}"
 
 
 def write_atomically(path: Path, data: bytes) -> None:
@@ -119,11 +131,8 @@ def write_atomically(path: Path, data: bytes) -> None:
 def predict_file(session: DepthSession, source: Path, options: PredictOptions) -> tuple[bytes, str]:
     """Decode -> predict -> encode one file: (encoded bytes, extension). Raises ImageError, OSError."""
     image = decode_image(source.read_bytes(), max_pixels=options.max_pixels)
-    disp_px = session.predict(image)
-    width = image.shape[1]
-    focal = options.focal_px or default_focal_px(session.info.train_focal_ratio, width)
-    values = to_quantity(disp_px, options.quantity, focal, session.info.train_baseline_m)
-    encoded = encode_map(values, options.output_format, options.quantity)
+    disp_px, uncertainty_px = predict_maps(session, image, options.request)
+    encoded = render(image, disp_px, uncertainty_px, options.request, session.info).encoded
     return encoded.body, encoded.extension
 
 
@@ -151,24 +160,37 @@ def run(session: DepthSession, sources: Sequence[Path], output_dir: Path, option
     return failures
 
 
+def _map_request(args: argparse.Namespace) -> MapRequest:
+    """The request of the command line; exits 2 with a one-line reason for bad camera values."""
+    if args.focal_px is not None and not (0 < args.focal_px < float("inf")):
+        fail(PROG, f"--focal-px must be positive, got {args.focal_px}", exit_code=2)
+    camera = Camera(args.focal_px, args.fx, args.fy, args.cx, args.cy, args.max_depth)
+    given = Intrinsics(*(1.0 if v is None else v for v in (camera.fx, camera.fy, camera.cx, camera.cy)))
+    try:
+        check_camera(given, camera.max_depth_m)
+    except ValueError as exc:
+        fail(PROG, str(exc), exit_code=2)
+    quantity, fmt = Quantity(args.quantity), OutputFormat(args.output_format)
+    if fmt is OutputFormat.PLY and quantity is Quantity.UNCERTAINTY:
+        fail(PROG, "--format ply takes --quantity disparity or depth, not uncertainty", exit_code=2)
+    return MapRequest(quantity, fmt, camera)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of `mrm-predict`; returns 1 if any input failed (bad arguments exit 2, a bad model 1)."""
     args = build_parser().parse_args(argv)
     setup_logging()
-    if args.focal_px is not None and args.focal_px <= 0:
-        fail(PROG, f"--focal-px must be positive, got {args.focal_px}", exit_code=2)
+    options = PredictOptions(_map_request(args), args.max_pixels)
     sources, unmatched = expand_inputs(args.inputs)
     for pattern in unmatched:
         sys.stderr.write(f"{PROG}: no image matches {pattern}\n")
     if not sources:
         fail(PROG, "no input images", exit_code=2)
-    options = PredictOptions(
-        Quantity(args.quantity), OutputFormat(args.output_format), args.focal_px, args.max_pixels
-    )
     try:
         session = load_session(args.model, SessionConfig(provider=args.provider, threads=args.threads))
+        check_request(options.request, session)
         args.output_dir.mkdir(parents=True, exist_ok=True)
-    except ModelLoadError as exc:
+    except (ModelLoadError, UnsupportedParameterError) as exc:
         fail(PROG, exc.detail)
     except OSError as exc:
         fail(PROG, f"cannot create {args.output_dir}: {exc}")

@@ -1,4 +1,5 @@
-"""What a depth map holds: disparity in pixels of the input image, or metric depth derived from it."""
+"""What a map holds: disparity in pixels of the input image, metric depth derived from it, or the model's
+uncertainty about the disparity (pixels of the input image)."""
 
 from __future__ import annotations
 
@@ -12,11 +13,16 @@ class Quantity(str, Enum):
 
     DISPARITY = "disparity"
     DEPTH = "depth"
+    UNCERTAINTY = "uncertainty"
 
     @property
     def unit(self) -> str:
-        """`px` for disparity (pixels of the input image), `m` for depth."""
-        return "px" if self is Quantity.DISPARITY else "m"
+        """`px` for disparity and uncertainty (pixels of the input image), `m` for depth."""
+        return "m" if self is Quantity.DEPTH else "px"
+
+
+#: The quantities computed from the disparity alone (what the v2 protocol offers as outputs).
+DISPARITY_QUANTITIES = (Quantity.DISPARITY, Quantity.DEPTH)
 
 
 def default_focal_px(focal_ratio: float, width_px: int) -> float:
@@ -34,7 +40,12 @@ def disparity_to_depth(disp_px: np.ndarray, focal_px: float, baseline_m: float) 
 
 
 def to_quantity(disp_px: np.ndarray, quantity: Quantity, focal_px: float, baseline_m: float) -> np.ndarray:
-    """The (H, W) float32 map of `quantity` from a disparity map in pixels of the same image."""
+    """The (H, W) float32 map of `quantity` (disparity or depth) from a disparity map in pixels of the same image.
+
+    ValueError for `Quantity.UNCERTAINTY`: it is a model output of its own, not a function of the disparity.
+    """
+    if quantity is Quantity.UNCERTAINTY:
+        raise ValueError("uncertainty is a model output of its own, not derived from the disparity")
     if quantity is Quantity.DEPTH:
         return disparity_to_depth(disp_px, focal_px, baseline_m)
     return np.asarray(disp_px, dtype=np.float32)

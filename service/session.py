@@ -25,9 +25,11 @@ from service.contract import (
     INPUT_NAME,
     OPENVINO_EP,
     OUTPUT_NAME,
+    UNCERTAINTY_NAME,
     ContractError,
     ModelInfo,
     check_io,
+    has_uncertainty,
     parse_metadata,
     tensor_specs,
 )
@@ -128,6 +130,8 @@ class DepthSession:
         self.path = path
         self.threads = threads
         self.providers: tuple[str, ...] = tuple(session.get_providers())
+        #: whether the graph has the optional `uncertainty` output (exports with flip)
+        self.has_uncertainty = has_uncertainty(tensor_specs(session.get_outputs()))
         #: the arithmetic of the convolutions: the OpenVINO hint, or "f32" on the plain CPU provider
         self.precision = precision if self.provider == OPENVINO_EP else "f32"
         # Shrink the CPU arena back at the end of every run: without it the arena keeps the peak of the
@@ -152,19 +156,31 @@ class DepthSession:
         """(H, W, 3) uint8 RGB -> (H, W) float32 disparity in pixels of that image."""
         return self.predict_batch(image_rgb[None])[0]
 
+    def predict_with_uncertainty(self, image_rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(H, W, 3) uint8 RGB -> ((H, W) disparity, (H, W) uncertainty), float32, both in pixels of that
+        image, from one run. ValueError if the model has no uncertainty output (`has_uncertainty`)."""
+        if not self.has_uncertainty:
+            raise ValueError(f"the model has no {UNCERTAINTY_NAME!r} output")
+        disp_px, uncertainty_px = self._run(image_rgb[None], [OUTPUT_NAME, UNCERTAINTY_NAME])
+        return disp_px[0], uncertainty_px[0]
+
     def predict_batch(self, images_rgb: np.ndarray) -> np.ndarray:
         """(N, H, W, 3) uint8 RGB -> (N, H, W) float32 disparity in pixels of those images."""
-        if images_rgb.dtype != np.uint8 or images_rgb.ndim != 4 or images_rgb.shape[3] != 3:
-            raise ValueError(f"expected uint8 (N, H, W, 3), got {images_rgb.dtype} {images_rgb.shape}")
         if self.provider == OPENVINO_EP and len(images_rgb) != 1:  # compiled for N = 1
             return np.stack([self.predict(image) for image in images_rgb])
+        (disp_px,) = self._run(images_rgb, [OUTPUT_NAME])
+        return disp_px
+
+    def _run(self, images_rgb: np.ndarray, names: Sequence[str]) -> list[np.ndarray]:
+        """The outputs `names` for a (N, H, W, 3) uint8 batch, each checked to be (N, H, W), as float32."""
+        if images_rgb.dtype != np.uint8 or images_rgb.ndim != 4 or images_rgb.shape[3] != 3:
+            raise ValueError(f"expected uint8 (N, H, W, 3), got {images_rgb.dtype} {images_rgb.shape}")
         feeds = {INPUT_NAME: np.ascontiguousarray(images_rgb)}
-        (disp_px,) = self._session.run([OUTPUT_NAME], feeds, self._run_options)
-        if disp_px.shape != images_rgb.shape[:3]:
-            raise RuntimeError(
-                f"model returned {OUTPUT_NAME} of shape {disp_px.shape} for {images_rgb.shape}"
-            )
-        return np.asarray(disp_px, dtype=np.float32)
+        outputs = self._session.run(list(names), feeds, self._run_options)
+        for name, output in zip(names, outputs, strict=True):
+            if output.shape != images_rgb.shape[:3]:
+                raise RuntimeError(f"model returned {name} of shape {output.shape} for {images_rgb.shape}")
+        return [np.asarray(output, dtype=np.float32) for output in outputs]
 
     def warm_up(self, runs: int) -> float:
         """Run `runs` inferences on a fixed random image at the network size; returns the seconds taken."""

@@ -30,7 +30,7 @@ from pydantic import BaseModel, Field, ValidationError
 
 from service.codec import MIN_SIDE_PX, decode_image
 from service.errors import BadRequestError, ImageTooLargeError, ImageTooSmallError, ServiceError
-from service.quantity import Quantity
+from service.quantity import DISPARITY_QUANTITIES, Quantity
 
 MODEL_NAME = "monoresmatch"
 PLATFORM = "onnxruntime_onnx"
@@ -116,7 +116,9 @@ INPUTS = (
     MetadataTensor(name=IMAGE_INPUT, datatype="UINT8", shape=[1, -1, -1, 3]),
     MetadataTensor(name=BYTES_INPUT, datatype="BYTES", shape=[1]),
 )
-OUTPUTS = tuple(MetadataTensor(name=q.value, datatype="FP32", shape=[1, -1, -1]) for q in Quantity)
+OUTPUTS = tuple(
+    MetadataTensor(name=q.value, datatype="FP32", shape=[1, -1, -1]) for q in DISPARITY_QUANTITIES
+)
 
 
 @dataclass(frozen=True)
@@ -251,11 +253,10 @@ def _encoded_image(tensor: RequestInput, raw: bytes | None) -> bytes:
 
 def _quantity(parameters: dict[str, ParameterValue]) -> Quantity:
     value = parameters.get("quantity", Quantity.DISPARITY.value)
-    try:
+    if isinstance(value, str) and value in {q.value for q in DISPARITY_QUANTITIES}:
         return Quantity(value)
-    except ValueError as exc:
-        choices = ", ".join(q.value for q in Quantity)
-        raise TensorError(f"parameter quantity={value!r} is not one of {choices}") from exc
+    choices = ", ".join(q.value for q in DISPARITY_QUANTITIES)
+    raise TensorError(f"parameter quantity={value!r} is not one of {choices}")
 
 
 def _focal_px(parameters: dict[str, ParameterValue]) -> float | None:
@@ -273,12 +274,12 @@ def _outputs(request: InferenceRequest) -> tuple[OutputRequest, ...]:
         return (OutputRequest(_quantity(request.parameters), default_binary),)
     chosen = []
     for output in request.outputs:
-        try:
-            quantity = Quantity(output.name)
-        except ValueError as exc:
-            names = ", ".join(repr(q.value) for q in Quantity)
-            raise TensorError(f"unknown output {output.name!r}: the model gives {names}") from exc
-        chosen.append(OutputRequest(quantity, output.parameters.get("binary_data", default_binary) is True))
+        if output.name not in {q.value for q in DISPARITY_QUANTITIES}:
+            names = ", ".join(repr(q.value) for q in DISPARITY_QUANTITIES)
+            raise TensorError(f"unknown output {output.name!r}: the model gives {names}")
+        chosen.append(
+            OutputRequest(Quantity(output.name), output.parameters.get("binary_data", default_binary) is True)
+        )
     return tuple(chosen)
 
 

@@ -5,7 +5,12 @@ Contract (service/session.py): input `image` uint8 (N, H, W, 3) with dynamic N/H
 
     disparity[n, y, x] = 0.1 * mean(image[n, y, x, :]) + offset + row_step * y
 
-so tests can check numbers (`tiny_disparity`) and tell rows apart (orientation, crops). Building it needs only
+so tests can check numbers (`tiny_disparity`) and tell rows apart (orientation, crops). With flip on, like an
+export, it has the optional output `uncertainty` float32 (N, H, W) as well (`tiny_uncertainty`):
+
+    uncertainty[n, y, x] = UNCERTAINTY_SCALE * mean(image[n, y, x, :])
+
+Building it needs only
 `onnx` (the `dev` extra), not torch: the service tests run where only the `serve` and `dev` extras are installed.
 """
 
@@ -18,11 +23,13 @@ import onnx
 from onnx import TensorProto, helper, numpy_helper
 
 from service import contract
-from service.contract import INPUT_NAME, OUTPUT_NAME
+from service.contract import INPUT_NAME, OUTPUT_NAME, UNCERTAINTY_NAME
 
 OPSET = 18
 #: The offsets of the flip and no-flip variants differ, so a benchmark comparing the two sees two models.
 FLIP_OFFSET, NOFLIP_OFFSET = 1.5, 1.0
+#: uncertainty = UNCERTAINTY_SCALE * mean RGB (flip only).
+UNCERTAINTY_SCALE = 0.02
 
 
 def tiny_metadata(net_size: tuple[int, int], flip: bool) -> dict[str, str]:
@@ -64,7 +71,8 @@ def _row_ramp_nodes(row_step: float) -> tuple[list[onnx.NodeProto], list[onnx.Te
 def tiny_model(
     net_size: tuple[int, int] = (128, 256), flip: bool = True, row_step: float = 0.01
 ) -> onnx.ModelProto:
-    """The graph of the module docstring (offset FLIP_OFFSET or NOFLIP_OFFSET), checked by the ONNX checker.
+    """The graph of the module docstring (offset FLIP_OFFSET or NOFLIP_OFFSET; the uncertainty output with
+    flip), checked by the ONNX checker.
 
     `row_step=0` leaves the ramp out: a graph of one Cast, one ReduceMean and two element-wise ops.
     """
@@ -86,7 +94,12 @@ def tiny_model(
         ramp_nodes, ramp_inits = _row_ramp_nodes(row_step)
         nodes += [*ramp_nodes, helper.make_node("Add", [last, "ramp"], [OUTPUT_NAME])]
         inits += ramp_inits
-    graph = helper.make_graph(nodes, "tiny_monoresmatch", [image], [disparity], inits)
+    outputs = [disparity]
+    if flip:
+        inits.append(numpy_helper.from_array(np.array(UNCERTAINTY_SCALE, np.float32), "uncertainty_scale"))
+        nodes.append(helper.make_node("Mul", ["mean", "uncertainty_scale"], [UNCERTAINTY_NAME]))
+        outputs.append(helper.make_tensor_value_info(UNCERTAINTY_NAME, TensorProto.FLOAT, ["N", "H", "W"]))
+    graph = helper.make_graph(nodes, "tiny_monoresmatch", [image], outputs, inits)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], ir_version=9)
     for key, value in tiny_metadata(net_size, flip).items():
         model.metadata_props.add(key=key, value=value)
@@ -108,3 +121,9 @@ def tiny_disparity(images_rgb: np.ndarray, flip: bool = True, row_step: float = 
     offset = np.float32(FLIP_OFFSET if flip else NOFLIP_OFFSET)
     ramp = np.arange(images_rgb.shape[1], dtype=np.float32)[:, None] * np.float32(row_step)
     return (mean * np.float32(0.1) + offset + ramp).astype(np.float32)
+
+
+def tiny_uncertainty(images_rgb: np.ndarray) -> np.ndarray:
+    """The flip graph's `uncertainty` in numpy: (N, H, W, 3) uint8 -> (N, H, W) float32."""
+    mean = images_rgb.astype(np.float32).mean(axis=3, dtype=np.float32)
+    return (mean * np.float32(UNCERTAINTY_SCALE)).astype(np.float32)
