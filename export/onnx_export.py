@@ -7,7 +7,10 @@ the **TorchScript exporter** (`torch.onnx.export(..., dynamo=False)`, pinned), t
 The file only appears at `output` (atomic rename) once all of that passed.
 
 Graph contract (`service.contract`): input `image` uint8 (N, H, W, 3) RGB, output `disparity` float32 (N, H, W)
-in pixels of the input image; N, H and W are dynamic (`service.contract.DYNAMIC_AXES`).
+in pixels of the input image and, with flip, a second output `uncertainty` float32 (N, H, W), also in pixels
+(`export.wrapper`); N, H and W are dynamic (`service.contract.DYNAMIC_AXES`). Both outputs are verified, each
+with the same tolerances; the uncertainty's relative difference is taken against the disparity's largest value
+(it is a difference of two disparities, so their scale is what its float error grows with).
 
 Default verification images: the one real KITTI frame shipped as package data (`export/verify_data`, source and
 licence in its README) at its recorded 1242x375 and resized to 640x480 and 1920x1080, so that an installed
@@ -49,7 +52,15 @@ from model.checkpoint import CheckpointError, load_checkpoint, read_checkpoint
 from model.network import MonoResMatch, build_model
 from model.sizes import DEFAULT_NET_SIZE, SIZE_MULTIPLE
 from service import contract
-from service.contract import CPU_EP, DYNAMIC_AXES, INPUT_NAME, OPENVINO_EP, OUTPUT_NAME, ModelInfo
+from service.contract import (
+    CPU_EP,
+    DYNAMIC_AXES,
+    INPUT_NAME,
+    OPENVINO_EP,
+    OUTPUT_NAME,
+    UNCERTAINTY_NAME,
+    ModelInfo,
+)
 
 log = logging.getLogger(__name__)
 
@@ -95,6 +106,8 @@ class VerificationCase:
     max_abs_disp_px: float
     onnx_seconds: float
     torch_seconds: float
+    #: which graph output was compared (`disparity`, or `uncertainty`, whose max_abs_disp_px is the disparity's)
+    output: str = OUTPUT_NAME
 
     @property
     def rel_diff(self) -> float:
@@ -232,9 +245,15 @@ def _checked_extra_metadata(extra: Mapping[str, str], built: Mapping[str, str]) 
     return dict(extra)
 
 
+def output_names(graph: DisparityGraph) -> list[str]:
+    """The graph outputs `graph` is exported with, in the order its forward returns them."""
+    return [OUTPUT_NAME, UNCERTAINTY_NAME] if graph.uncertainty else [OUTPUT_NAME]
+
+
 def export_onnx(graph: DisparityGraph, path: Path, opset: int) -> None:
     """Trace `graph` to `path` with the TorchScript exporter (input/output names, `DYNAMIC_AXES`)."""
     example = torch.zeros(1, 375, 1242, 3, dtype=torch.uint8)
+    names = [INPUT_NAME, *output_names(graph)]
     with warnings.catch_warnings():
         # Deprecation notice of the TorchScript exporter and TracerWarnings for the (static) network size checks.
         warnings.simplefilter("ignore")
@@ -244,8 +263,8 @@ def export_onnx(graph: DisparityGraph, path: Path, opset: int) -> None:
                 (example,),
                 str(path),
                 input_names=[INPUT_NAME],
-                output_names=[OUTPUT_NAME],
-                dynamic_axes={name: dict(axes) for name, axes in DYNAMIC_AXES.items()},
+                output_names=output_names(graph),
+                dynamic_axes={name: dict(DYNAMIC_AXES[name]) for name in names},
                 opset_version=opset,
                 do_constant_folding=True,
                 dynamo=False,
@@ -261,7 +280,10 @@ def finalize_model(path: Path, metadata: Mapping[str, str]) -> None:
     del model.metadata_props[:]
     for key, value in metadata.items():
         model.metadata_props.add(key=key, value=value)
-    model.doc_string = "monoResMatch: image uint8 (N, H, W, 3) RGB -> disparity float32 (N, H, W) in pixels of the input image"
+    model.doc_string = (
+        "monoResMatch: image uint8 (N, H, W, 3) RGB -> disparity float32 (N, H, W) in pixels of the input image"
+        " [, uncertainty float32 (N, H, W): |d - fliplr(d_flip)| in pixels, with flip]"
+    )
     onnx.save(model, str(path))
     onnx.checker.check_model(str(path), full_check=True)
 
@@ -364,18 +386,36 @@ def make_session(path: Path, provider: str) -> Any:
     return session
 
 
+def _torch_outputs(graph: DisparityGraph, batch: np.ndarray) -> list[np.ndarray]:
+    """The PyTorch module's outputs for a batch, in `output_names` order."""
+    with torch.no_grad():
+        result = graph(torch.from_numpy(batch))
+    return [t.numpy() for t in (result if isinstance(result, tuple) else (result,))]
+
+
+def _max_abs_diff(name: str, provider: str, got: np.ndarray, expected: np.ndarray) -> float:
+    """max |got - expected| (inf for a NaN); ExportError for a wrong shape or dtype."""
+    if got.shape != expected.shape or got.dtype != np.float32:
+        raise ExportError(
+            f"{provider} returned {got.dtype} {got.shape} for {name}, expected float32 {expected.shape}"
+        )
+    diff = np.abs(got.astype(np.float64) - expected.astype(np.float64))
+    return float(np.nan_to_num(diff, nan=np.inf).max())
+
+
 def verify(
     path: Path, graph: DisparityGraph, images: Sequence[tuple[str, np.ndarray]], providers: Sequence[str]
 ) -> tuple[VerificationCase, ...]:
     """Run every image through `graph` and through `path` on each provider; the figures, nothing raised.
 
-    One provider session at a time: at 384x1280 each holds GBs."""
+    One case per image, provider and output (`output_names`). One provider session at a time: at 384x1280
+    each holds GBs."""
+    names = output_names(graph)
     references = []
     for name, rgb in tqdm(images, desc="verify: torch", unit="image", file=sys.stderr, disable=None):
         batch = np.ascontiguousarray(rgb[None])
         start = time.perf_counter()
-        with torch.no_grad():
-            expected = graph(torch.from_numpy(batch)).numpy()
+        expected = _torch_outputs(graph, batch)
         references.append((name, batch, expected, time.perf_counter() - start))
     cases: list[VerificationCase] = []
     for provider in providers:
@@ -385,36 +425,37 @@ def verify(
             references, desc=f"verify: {short}", unit="image", file=sys.stderr, disable=None
         ):
             start = time.perf_counter()
-            (got,) = session.run([OUTPUT_NAME], {INPUT_NAME: batch})
+            got = session.run(names, {INPUT_NAME: batch})
             onnx_seconds = time.perf_counter() - start
-            if got.shape != expected.shape or got.dtype != np.float32:
-                raise ExportError(
-                    f"{provider} returned {got.dtype} {got.shape} for {name}, expected float32 {expected.shape}"
+            disparity_scale = float(np.abs(expected[0]).max())
+            for output, got_map, expected_map in zip(names, got, expected, strict=True):
+                cases.append(
+                    VerificationCase(
+                        name=name,
+                        provider=short,
+                        height=int(batch.shape[1]),
+                        width=int(batch.shape[2]),
+                        max_abs_diff_px=_max_abs_diff(name, provider, got_map, expected_map),
+                        max_abs_disp_px=disparity_scale,
+                        onnx_seconds=onnx_seconds,
+                        torch_seconds=torch_seconds,
+                        output=output,
+                    )
                 )
-            diff = np.abs(got.astype(np.float64) - expected.astype(np.float64))
-            cases.append(
-                VerificationCase(
-                    name=name,
-                    provider=short,
-                    height=int(batch.shape[1]),
-                    width=int(batch.shape[2]),
-                    max_abs_diff_px=float(np.nan_to_num(diff, nan=np.inf).max()),
-                    max_abs_disp_px=float(np.abs(expected).max()),
-                    onnx_seconds=onnx_seconds,
-                    torch_seconds=torch_seconds,
-                )
-            )
         del session
     return tuple(cases)
 
 
 def format_cases(cases: Sequence[VerificationCase]) -> str:
     """The verification figures as a text table."""
-    header = f"{'image':<18} {'provider':<9} {'max|diff| px':>12} {'max|disp| px':>12} {'rel':>9} {'ok':>3}"
+    header = (
+        f"{'image':<18} {'output':<11} {'provider':<9} {'max|diff| px':>12} {'max|disp| px':>12} "
+        f"{'rel':>9} {'ok':>3}"
+    )
     lines = [header, "-" * len(header)]
     for c in cases:
         lines.append(
-            f"{c.name:<18} {c.provider:<9} {c.max_abs_diff_px:>12.3e} {c.max_abs_disp_px:>12.4g} "
+            f"{c.name:<18} {c.output:<11} {c.provider:<9} {c.max_abs_diff_px:>12.3e} {c.max_abs_disp_px:>12.4g} "
             f"{c.rel_diff:>9.2e} {'yes' if c.passed else 'NO':>3}"
         )
     lines.append(f"tolerance: max|diff| <= {ABS_TOL_PX:g} px and rel <= {REL_TOL:g}")
@@ -444,7 +485,7 @@ def _check_cases(cases: tuple[VerificationCase, ...]) -> None:
         worst = max(failed, key=lambda c: c.max_abs_diff_px)
         raise VerificationError(
             f"ONNX output differs from PyTorch on {len(failed)} of {len(cases)} checks "
-            f"(worst: {worst.name} on {worst.provider}, max |diff| {worst.max_abs_diff_px:.3e} px, "
+            f"(worst: {worst.name} {worst.output} on {worst.provider}, max |diff| {worst.max_abs_diff_px:.3e} px, "
             f"rel {worst.rel_diff:.2e}; tolerance {ABS_TOL_PX:g} px / {REL_TOL:g}); nothing written",
             cases,
         )
@@ -482,7 +523,7 @@ def export_model(
     if not source.trained:
         log.warning("exporting an UNTRAINED network (%s): mrm.trained=false", source.description)
     images = _verification_images(verify_images)
-    graph = DisparityGraph(network, net_size, flip).eval()
+    graph = DisparityGraph(network, net_size, flip, uncertainty=flip).eval()
     metadata = build_metadata(source, net_size, flip, opset)
     metadata.update(_checked_extra_metadata(extra_metadata or {}, metadata))
     with atomic_path(output, suffix=".tmp.onnx") as tmp:

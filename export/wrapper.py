@@ -9,6 +9,17 @@ forward(image (N, H, W, 3) uint8 RGB, any N/H/W) -> disparity (N, H, W) float32,
 4. `refined[0]` blended with monodepth's ramp masks (`model.postprocess.FlipBlend`, spec §5);
 5. bilinear back to (H, W) with half-pixel centres (cv2 INTER_LINEAR) and x W / net_w (spec §7).
 
+With `uncertainty=True` (flip only) forward returns (disparity, uncertainty), the second (N, H, W) float32 also
+in pixels of the input image: |d - fliplr(d_flip)|, where d is `refined[0]` of the image and d_flip that of its
+mirror, at the network resolution and *before* the blend (the two maps the blend takes, not the blended one),
+then resized and scaled exactly like the disparity (step 5). This is the "Post" baseline of Poggi et al., "On
+the uncertainty of self-supervised monocular depth estimation" (CVPR 2020), as their `generate_maps.py`
+computes it (`np.abs(pred_disp[:N] - pred_disp[N:, :, ::-1])` on the two halves of the flip batch, before
+`batch_post_process_disparity`). Taken from it: which maps are differenced and that it is before the blend.
+Not taken: they difference monodepth2's sigmoid disparities and save them without normalisation as 16-bit
+PNGs; here the maps are the network's disparities in pixels, so the uncertainty is in pixels too. Why: the
+mirror pass is already paid for by the blend, so this costs one subtraction and one resize.
+
 The dynamic sizes are read from the input's shape as 0-d int64 tensors (`input_size`), so a traced export keeps
 N, H and W symbolic; inside the network every shape is static (the network always sees (2N, 3, net_h, net_w)).
 
@@ -89,26 +100,38 @@ class DisparityGraph(nn.Module):
     """
 
     def __init__(
-        self, network: nn.Module, net_size: tuple[int, int] = DEFAULT_NET_SIZE, flip: bool = True
+        self,
+        network: nn.Module,
+        net_size: tuple[int, int] = DEFAULT_NET_SIZE,
+        flip: bool = True,
+        uncertainty: bool = False,
     ) -> None:
         super().__init__()
         net_h, net_w = net_size
         if net_h <= 0 or net_w <= 0 or net_h % SIZE_MULTIPLE or net_w % SIZE_MULTIPLE:
             raise ValueError(f"net size must be positive multiples of {SIZE_MULTIPLE}, got {net_h}x{net_w}")
+        if uncertainty and not flip:
+            raise ValueError("the uncertainty is the disagreement of the flip pass: it needs flip=True")
         self.network = network
         self.net_size = (net_h, net_w)
         self.flip = flip
+        self.uncertainty = uncertainty
         self.blend = FlipBlend(net_w)
 
-    def forward(self, image: Tensor) -> Tensor:
+    def forward(self, image: Tensor) -> Tensor | tuple[Tensor, Tensor]:
+        """disparity (N, H, W), or (disparity, uncertainty) with `uncertainty=True` (module docstring)."""
         height, width = input_size(image, 1), input_size(image, 2)
         net_h, net_w = self.net_size
         x = image.permute(0, 3, 1, 2).to(torch.float32) / 255.0
         x = resize_to_network(x, self.net_size)
-        if self.flip:
-            batch = torch.cat([x, torch.flip(x, dims=[3])], dim=0)
-            refined = self.network(batch).refined[0].reshape(2, -1, 1, net_h, net_w)
-            disp_px = self.blend(refined[0], refined[1])
-        else:
+        if not self.flip:
             disp_px = self.network(x).refined[0]
-        return resize_disparity_to_input(disp_px, height, width, self.net_size)[:, 0]
+            return resize_disparity_to_input(disp_px, height, width, self.net_size)[:, 0]
+        batch = torch.cat([x, torch.flip(x, dims=[3])], dim=0)
+        refined = self.network(batch).refined[0].reshape(2, -1, 1, net_h, net_w)
+        disp_px = resize_disparity_to_input(self.blend(refined[0], refined[1]), height, width, self.net_size)
+        if not self.uncertainty:
+            return disp_px[:, 0]
+        disagreement = torch.abs(refined[0] - torch.flip(refined[1], dims=[3]))
+        uncertainty_px = resize_disparity_to_input(disagreement, height, width, self.net_size)
+        return disp_px[:, 0], uncertainty_px[:, 0]

@@ -20,7 +20,7 @@ import torch
 import export.onnx_export as onnx_export
 from export.cli import main
 from export.onnx_export import KITTI_BASELINE_M, KITTI_FOCAL_RATIO, ExportReport, export_model, read_rgb
-from model.checkpoint import save_checkpoint
+from model.checkpoint import load_checkpoint, save_checkpoint
 from model.network import ModelConfig, build_model
 from tests.conftest import KITTI_LEFT
 
@@ -87,11 +87,16 @@ def test_export_writes_a_verified_model_with_dynamic_uint8_interface(trained_exp
     model = onnx.load(str(report.output), load_external_data=False)
     assert [o.version for o in model.opset_import if o.domain in ("", "ai.onnx")] == [17]
     (image,) = model.graph.input
-    (disparity,) = model.graph.output
+    disparity, uncertainty = model.graph.output  # flip on: the uncertainty output too
     assert (image.name, image.type.tensor_type.elem_type) == ("image", onnx.TensorProto.UINT8)
     assert (disparity.name, disparity.type.tensor_type.elem_type) == ("disparity", onnx.TensorProto.FLOAT)
+    assert (uncertainty.name, uncertainty.type.tensor_type.elem_type) == (
+        "uncertainty",
+        onnx.TensorProto.FLOAT,
+    )
     assert [d.dim_param or d.dim_value for d in image.type.tensor_type.shape.dim] == ["N", "H", "W", 3]
     assert [d.dim_param for d in disparity.type.tensor_type.shape.dim] == ["N", "H", "W"]
+    assert [d.dim_param for d in uncertainty.type.tensor_type.shape.dim] == ["N", "H", "W"]
     assert not any(n.op_type == "Pad" and n.input[-1] == "" for n in model.graph.node)
     assert not list(report.output.parent.glob(".*tmp*"))  # no temporary files left behind
 
@@ -109,6 +114,36 @@ def test_metadata_of_a_checkpoint_export(trained_export) -> None:
     assert float(meta["mrm.train_focal_ratio"]) == 0.8
     assert meta["mrm.opset"] == "17"
     assert dict(report.metadata) == meta
+
+
+def test_both_outputs_are_verified(trained_export) -> None:
+    report, _ = trained_export
+    by_output = {(c.name, c.provider, c.output) for c in report.cases}
+    providers = {c.provider for c in report.cases}
+    assert by_output == {(KITTI_LEFT.name, p, o) for p in providers for o in ("disparity", "uncertainty")}
+    uncertainty_cases = [c for c in report.cases if c.output == "uncertainty"]
+    assert all(c.passed for c in uncertainty_cases)
+    assert "uncertainty" in onnx_export.format_cases(report.cases)
+
+
+def test_uncertainty_is_the_disagreement_of_the_image_and_its_mirror(trained_export, session) -> None:
+    """At the network size (no resize, x W/net_w = 1): |d - fliplr(d_flip)| of the raw network outputs, before
+    the blend, computed here from the checkpoint's network alone; and where the two passes disagree, the
+    blended disparity lies between them."""
+    _, checkpoint = trained_export
+    network = load_checkpoint(checkpoint).eval()
+    image = cv2.resize(read_rgb(KITTI_LEFT), NET_SIZE[::-1], interpolation=cv2.INTER_AREA)
+    disp, uncertainty = session.run(["disparity", "uncertainty"], {"image": image[None]})
+    x = torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255.0
+    with torch.no_grad():
+        direct = network(x).refined[0][0, 0].numpy().astype(np.float64)
+        mirrored = network(torch.flip(x, dims=[3])).refined[0][0, 0].numpy()[:, ::-1].astype(np.float64)
+    expected = np.abs(direct - mirrored)
+    np.testing.assert_allclose(uncertainty[0], expected, rtol=0, atol=1e-4 * np.abs(direct).max())
+    assert expected.mean() > 1e-3 and (uncertainty >= 0).all()  # the passes differ: not a map of zeros
+    low, high = np.minimum(direct, mirrored), np.maximum(direct, mirrored)
+    tolerance = 1e-4 * np.abs(direct).max()
+    assert ((disp[0] >= low - tolerance) & (disp[0] <= high + tolerance)).all()
 
 
 def test_mirror_symmetric_image_gives_mirror_symmetric_disparity(session) -> None:
@@ -169,7 +204,9 @@ def test_cli_random_init_exports_untrained_single_pass_model(tmp_path: Path, cap
     assert "WARNING" in captured.err and "UNTRAINED" in captured.err
     for size in ("1242x375", "640x480", "1920x1080"):  # the default verification set, figures on stdout
         assert size in captured.out
-    meta = {p.key: p.value for p in onnx.load(str(output), load_external_data=False).metadata_props}
+    model = onnx.load(str(output), load_external_data=False)
+    assert [o.name for o in model.graph.output] == ["disparity"]  # no flip pass: no uncertainty
+    meta = {p.key: p.value for p in model.metadata_props}
     assert meta["mrm.trained"] == "false" and meta["mrm.checkpoint_sha256"] == ""
     assert meta["mrm.flip"] == "false" and meta["mrm.net_width"] == "128"
     assert float(meta["mrm.train_baseline_m"]) == KITTI_BASELINE_M

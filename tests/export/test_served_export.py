@@ -81,6 +81,19 @@ def test_depth_session_reads_the_export_and_matches_plain_onnxruntime(
     )
 
 
+def test_the_export_serves_its_uncertainty(exported: Path, kitti_rgb: np.ndarray) -> None:
+    session = load_session(exported, SessionConfig(provider="cpu"))
+    assert session.has_uncertainty
+    plain = ort.InferenceSession(str(exported), providers=[CPU_EP])
+    disp, uncertainty = plain.run(
+        ["disparity", "uncertainty"], {"image": np.ascontiguousarray(kitti_rgb)[None]}
+    )
+    got_disp, got_uncertainty = session.predict_with_uncertainty(kitti_rgb)
+    np.testing.assert_allclose(got_disp, disp[0])
+    np.testing.assert_allclose(got_uncertainty, uncertainty[0])
+    assert got_uncertainty.shape == (375, 1242) and float(got_uncertainty.mean()) > 0
+
+
 @pytest.fixture(scope="module")
 def client(exported: Path) -> Iterator[TestClient]:
     with TestClient(create_app(Settings(model_path=exported, provider="cpu"))) as test_client:
@@ -104,6 +117,18 @@ def test_depth_route_serves_the_export(client: TestClient, reference: np.ndarray
     np.testing.assert_allclose(
         decoded, np.rint(np.clip(reference, 0, 255.99) * 256) / 256, atol=1 / 256 + 1e-9
     )
+
+
+def test_depth_route_serves_the_uncertainty_and_points_of_the_export(client: TestClient) -> None:
+    headers = {"content-type": "image/png"}
+    data = KITTI_LEFT.read_bytes()
+    uncertainty = client.post("/v1/depth?quantity=uncertainty&format=json", content=data, headers=headers)
+    assert uncertainty.status_code == 200, uncertainty.text
+    document = uncertainty.json()
+    assert document["unit"] == "px" and document["uncertainty_px_mean"] > 0
+    ply = client.post("/v1/depth?format=ply&max_depth=1000", content=data, headers=headers)
+    assert ply.status_code == 200 and ply.content.startswith(b"ply\nformat binary_little_endian 1.0\n")
+    assert int(ply.headers["x-mrm-points"]) > 0
 
 
 def test_memory_is_handed_back_after_a_large_image(tmp_path: Path, exported: Path) -> None:
