@@ -94,6 +94,27 @@ def uncertainty_summary(uncertainty_px: np.ndarray) -> dict[str, float | None]:
     return {"uncertainty_px_mean": float(finite.mean(dtype=np.float64)) if finite.size else None}
 
 
+def quantity_map(
+    disp_px: np.ndarray,
+    uncertainty_px: np.ndarray | None,
+    quantity: Quantity,
+    focal_px: float,
+    info: ModelInfo,
+) -> np.ndarray:
+    """The (H, W) float32 map of `quantity`; ValueError for uncertainty when `uncertainty_px` is None."""
+    if quantity is Quantity.UNCERTAINTY:
+        if uncertainty_px is None:
+            raise ValueError("quantity=uncertainty needs the model's uncertainty map")
+        return uncertainty_px
+    return to_quantity(disp_px, quantity, focal_px, info.train_baseline_m)
+
+
+def default_focal(request: MapRequest, info: ModelInfo, width: int) -> float:
+    """The client's focal_px, or the training focal ratio x `width`."""
+    focal_px = request.camera.focal_px
+    return focal_px if focal_px is not None else default_focal_px(info.train_focal_ratio, width)
+
+
 def render(
     image_rgb: np.ndarray,
     disp_px: np.ndarray,
@@ -115,11 +136,6 @@ def render(
         vertices = point_cloud(disp_px, image_rgb, intrinsics, info.train_baseline_m, camera.max_depth_m)
         body = encode_ply(vertices, intrinsics, info.train_baseline_m)
         return Rendered(EncodedMap(body, PLY_MEDIA_TYPE, ".ply"), intrinsics.fx, len(vertices))
-    if request.quantity is Quantity.UNCERTAINTY:
-        if uncertainty_px is None:
-            raise ValueError("quantity=uncertainty needs the model's uncertainty map")
-        values = uncertainty_px
-    else:
-        values = to_quantity(disp_px, request.quantity, focal, info.train_baseline_m)
+    values = quantity_map(disp_px, uncertainty_px, request.quantity, focal, info)
     summary = uncertainty_summary(uncertainty_px) if uncertainty_px is not None else None
     return Rendered(encode_map(values, request.fmt, request.quantity, summary), focal)

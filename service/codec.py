@@ -240,14 +240,19 @@ def magma(t: np.ndarray) -> np.ndarray:
     return np.rint(np.clip(rgb, 0.0, 1.0) * 255).astype(np.uint8)
 
 
-def encode_colormap(values: np.ndarray) -> bytes:
-    """8-bit RGB PNG preview, for eyes only: magma over the image's valid min..max; invalid pixels black."""
+def colorize(values: np.ndarray) -> np.ndarray:
+    """(H, W) map -> (H, W, 3) uint8 RGB: magma over the map's valid (finite, > 0) min..max; invalid black."""
     valid = np.isfinite(values) & (values > 0)
     colours = np.zeros((*values.shape, 3), dtype=np.uint8)
     if valid.any():
         low, high = float(values[valid].min()), float(values[valid].max())
         t = (values - low) / (high - low) if high > low else np.ones_like(values)
         colours[valid] = magma(t[valid])
+    return colours
+
+
+def encode_colormap(values: np.ndarray) -> bytes:
+    """8-bit RGB PNG preview, for eyes only: `colorize`d."""
     buffer = io.BytesIO()
-    Image.fromarray(colours).save(buffer, format="PNG", compress_level=1)
+    Image.fromarray(colorize(values)).save(buffer, format="PNG", compress_level=1)
     return buffer.getvalue()

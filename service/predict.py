@@ -1,7 +1,9 @@
 """`mrm-predict`: run the ONNX model on image files, folders or globs, offline, with the service's codec.
 
 Each input `DIR/name.ext` gives `OUTPUT_DIR/name_<quantity>.<png|npy|json>` (`..._colormap.png` for the
-preview, `name_points.ply` for a point cloud), written atomically. A file that cannot be read or decoded is reported on stderr and skipped; the
+preview, `name_points.ply` for a point cloud), written atomically. A video input (`service.video`, needs
+opencv-python-headless) gives `name_<quantity>.mp4` with `--format mp4` (the input beside the colour-mapped map,
+2W x H, same frame rate) or `name/000000.npy`, ... with `--format npy`. A file that cannot be read or decoded is reported on stderr and skipped; the
 exit status is 1 if any input failed, 0 otherwise.
 """
 
@@ -27,9 +29,12 @@ from service.pointcloud import DEFAULT_MAX_DEPTH_M, Intrinsics, check_camera
 from service.quantity import Quantity
 from service.session import DepthSession, SessionConfig, load_session
 from service.settings import Settings
+from service.video import VIDEO_SUFFIXES, is_video, video_to_mp4, video_to_npy
 
 PROG = "mrm-predict"
 IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff"})
+#: The --format of video inputs only: a side-by-side video (`service.video`).
+MP4 = "mp4"
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +45,8 @@ class PredictOptions:
 
     request: MapRequest
     max_pixels: int
+    #: `--format mp4`: videos become side-by-side videos (request.fmt is then COLORMAP)
+    mp4: bool = False
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -59,10 +66,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--format",
         dest="output_format",
-        choices=[f.value for f in OutputFormat],
+        choices=[*(f.value for f in OutputFormat), MP4],
         default=OutputFormat.PNG.value,
         help="png: 16-bit, value x 256 (default); npy: float32; json; colormap: magma preview; "
-        "ply: point cloud",
+        "ply: point cloud; mp4 (videos only): the input beside the colour-mapped map, 2W x H",
     )
     parser.add_argument(
         "--focal-px", type=float, help="focal length for depth (default: training ratio x width)"
@@ -95,7 +102,8 @@ def expand_inputs(patterns: Iterable[str]) -> tuple[list[Path], list[str]]:
     for pattern in patterns:
         path = Path(pattern)
         if path.is_dir():
-            matches = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+            suffixes = IMAGE_SUFFIXES | VIDEO_SUFFIXES
+            matches = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in suffixes)
         elif path.is_file():
             matches = [path]
         elif glob.has_magic(pattern):
@@ -136,12 +144,30 @@ def predict_file(session: DepthSession, source: Path, options: PredictOptions) -
     return encoded.body, encoded.extension
 
 
+def predict_video(session: DepthSession, source: Path, output_dir: Path, options: PredictOptions) -> str:
+    """A video into output_dir (`service.video`); returns the name written. Raises ImageError, OSError."""
+    request = options.request
+    if options.mp4:
+        name = f"{source.stem}_{request.quantity.value}.mp4"
+        video_to_mp4(session, source, output_dir / name, request, options.max_pixels)
+        return name
+    if request.fmt is not OutputFormat.NPY:
+        raise ImageError(f"a video takes --format {MP4} or npy, not {request.fmt.value}")
+    video_to_npy(session, source, output_dir / source.stem, request, options.max_pixels)
+    return source.stem
+
+
 def run(session: DepthSession, sources: Sequence[Path], output_dir: Path, options: PredictOptions) -> int:
     """Predict every source into output_dir; returns the number of failures (each reported on stderr)."""
     failures = 0
     written: dict[str, Path] = {}
-    for source in tqdm(sources, desc=PROG, unit="image", file=sys.stderr):
+    for source in tqdm(sources, desc=PROG, unit="input", file=sys.stderr):
         try:
+            if is_video(source):
+                written[predict_video(session, source, output_dir, options)] = source
+                continue
+            if options.mp4:
+                raise ImageError(f"--format {MP4} takes videos, not images")
             body, extension = predict_file(session, source, options)
         except (ImageError, OSError) as exc:
             failures += 1
@@ -170,7 +196,8 @@ def _map_request(args: argparse.Namespace) -> MapRequest:
         check_camera(given, camera.max_depth_m)
     except ValueError as exc:
         fail(PROG, str(exc), exit_code=2)
-    quantity, fmt = Quantity(args.quantity), OutputFormat(args.output_format)
+    quantity = Quantity(args.quantity)
+    fmt = OutputFormat.COLORMAP if args.output_format == MP4 else OutputFormat(args.output_format)
     if fmt is OutputFormat.PLY and quantity is Quantity.UNCERTAINTY:
         fail(PROG, "--format ply takes --quantity disparity or depth, not uncertainty", exit_code=2)
     return MapRequest(quantity, fmt, camera)
@@ -180,7 +207,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of `mrm-predict`; returns 1 if any input failed (bad arguments exit 2, a bad model 1)."""
     args = build_parser().parse_args(argv)
     setup_logging()
-    options = PredictOptions(_map_request(args), args.max_pixels)
+    options = PredictOptions(_map_request(args), args.max_pixels, mp4=args.output_format == MP4)
     sources, unmatched = expand_inputs(args.inputs)
     for pattern in unmatched:
         sys.stderr.write(f"{PROG}: no image matches {pattern}\n")
@@ -195,5 +222,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as exc:
         fail(PROG, f"cannot create {args.output_dir}: {exc}")
     failed = run(session, sources, args.output_dir, options)
-    sys.stderr.write(f"{PROG}: wrote {len(sources) - failed} of {len(sources)} maps to {args.output_dir}\n")
+    sys.stderr.write(
+        f"{PROG}: wrote {len(sources) - failed} of {len(sources)} outputs to {args.output_dir}\n"
+    )
     return 1 if failed or unmatched else 0
