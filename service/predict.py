@@ -222,7 +222,5 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as exc:
         fail(PROG, f"cannot create {args.output_dir}: {exc}")
     failed = run(session, sources, args.output_dir, options)
-    sys.stderr.write(
-        f"{PROG}: wrote {len(sources) - failed} of {len(sources)} outputs to {args.output_dir}\n"
-    )
+    sys.stderr.write(f"{PROG}: wrote {len(sources) - failed} of {len(sources)} maps to {args.output_dir}\n")
     return 1 if failed or unmatched else 0

@@ -3,6 +3,7 @@ tiny stand-in graph (tests/tiny_onnx.py). Here and not in tests/service: these n
 
 from __future__ import annotations
 
+import subprocess
 import sys
 from pathlib import Path
 
@@ -112,3 +113,9 @@ def test_mp4_refuses_images_and_videos_refuse_image_formats(model: Path, clip: P
     assert predict(*image_as_mp4) == 1
     assert predict(str(clip), "--model", str(model), "--format", "png", "--output-dir", str(tmp_path)) == 1
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_service_and_image_prediction_do_not_import_opencv() -> None:
+    probe = "import sys, service.app, service.predict, service.video; print('cv2' in sys.modules)"
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout.strip() == "False", done.stderr
