@@ -1,7 +1,9 @@
 """`mrm-predict`: run the ONNX model on image files, folders or globs, offline, with the service's codec.
 
 Each input `DIR/name.ext` gives `OUTPUT_DIR/name_<quantity>.<png|npy|json>` (`..._colormap.png` for the
-preview), written atomically. A file that cannot be read or decoded is reported on stderr and skipped; the
+preview, `name_points.ply` for a point cloud), written atomically. A video input (`service.video`, needs
+opencv-python-headless) gives `name_<quantity>.mp4` with `--format mp4` (the input beside the colour-mapped map,
+2W x H, same frame rate) or `name/000000.npy`, ... with `--format npy`. A file that cannot be read or decoded is reported on stderr and skipped; the
 exit status is 1 if any input failed, 0 otherwise.
 """
 
@@ -19,15 +21,20 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from service.answer import Camera, MapRequest, check_request, predict_maps, render
 from service.cli_common import OneLineArgumentParser, fail, setup_logging
-from service.codec import OutputFormat, decode_image, encode_map
-from service.errors import ImageError, ModelLoadError
-from service.quantity import Quantity, default_focal_px, to_quantity
+from service.codec import OutputFormat, decode_image
+from service.errors import ImageError, ModelLoadError, UnsupportedParameterError
+from service.pointcloud import DEFAULT_MAX_DEPTH_M, Intrinsics, check_camera
+from service.quantity import Quantity
 from service.session import DepthSession, SessionConfig, load_session
 from service.settings import Settings
+from service.video import VIDEO_SUFFIXES, is_video, video_to_mp4, video_to_npy
 
 PROG = "mrm-predict"
 IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff"})
+#: The --format of video inputs only: a side-by-side video (`service.video`).
+MP4 = "mp4"
 
 log = logging.getLogger(__name__)
 
@@ -36,10 +43,10 @@ log = logging.getLogger(__name__)
 class PredictOptions:
     """What to compute for every image and how to store it."""
 
-    quantity: Quantity
-    output_format: OutputFormat
-    focal_px: float | None
+    request: MapRequest
     max_pixels: int
+    #: `--format mp4`: videos become side-by-side videos (request.fmt is then COLORMAP)
+    mp4: bool = False
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -54,17 +61,26 @@ def build_parser() -> argparse.ArgumentParser:
         "--quantity",
         choices=[q.value for q in Quantity],
         default=Quantity.DISPARITY.value,
-        help="disparity (px of the input image, default) or depth (m)",
+        help="disparity (px of the input image, default), depth (m) or uncertainty (px)",
     )
     parser.add_argument(
         "--format",
         dest="output_format",
-        choices=[f.value for f in OutputFormat],
+        choices=[*(f.value for f in OutputFormat), MP4],
         default=OutputFormat.PNG.value,
-        help="png: 16-bit, value x 256 (default); npy: float32; json; colormap: magma preview",
+        help="png: 16-bit, value x 256 (default); npy: float32; json; colormap: magma preview; "
+        "ply: point cloud; mp4 (videos only): the input beside the colour-mapped map, 2W x H",
     )
     parser.add_argument(
         "--focal-px", type=float, help="focal length for depth (default: training ratio x width)"
+    )
+    for name, default in (("fx", "--focal-px"), ("fy", "fx"), ("cx", "W / 2"), ("cy", "H / 2")):
+        parser.add_argument(f"--{name}", type=float, help=f"ply: {name} in px (default {default})")
+    parser.add_argument(
+        "--max-depth",
+        type=float,
+        default=DEFAULT_MAX_DEPTH_M,
+        help=f"ply: leave out points farther than this, metres (default {DEFAULT_MAX_DEPTH_M:g})",
     )
     parser.add_argument(
         "--provider", choices=("auto", "cpu", "openvino"), default="auto", help="(default auto)"
@@ -86,7 +102,8 @@ def expand_inputs(patterns: Iterable[str]) -> tuple[list[Path], list[str]]:
     for pattern in patterns:
         path = Path(pattern)
         if path.is_dir():
-            matches = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+            suffixes = IMAGE_SUFFIXES | VIDEO_SUFFIXES
+            matches = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in suffixes)
         elif path.is_file():
             matches = [path]
         elif glob.has_magic(pattern):
@@ -100,8 +117,11 @@ def expand_inputs(patterns: Iterable[str]) -> tuple[list[Path], list[str]]:
 
 
 def output_name(source: Path, options: PredictOptions, extension: str) -> str:
-    suffix = "_colormap" if options.output_format is OutputFormat.COLORMAP else ""
-    return f"{source.stem}_{options.quantity.value}{suffix}{extension}"
+    request = options.request
+    if request.fmt is OutputFormat.PLY:
+        return f"{source.stem}_points{extension}"
+    suffix = "_colormap" if request.fmt is OutputFormat.COLORMAP else ""
+    return f"{source.stem}_{request.quantity.value}{suffix}{extension}"
 
 
 def write_atomically(path: Path, data: bytes) -> None:
@@ -119,20 +139,35 @@ def write_atomically(path: Path, data: bytes) -> None:
 def predict_file(session: DepthSession, source: Path, options: PredictOptions) -> tuple[bytes, str]:
     """Decode -> predict -> encode one file: (encoded bytes, extension). Raises ImageError, OSError."""
     image = decode_image(source.read_bytes(), max_pixels=options.max_pixels)
-    disp_px = session.predict(image)
-    width = image.shape[1]
-    focal = options.focal_px or default_focal_px(session.info.train_focal_ratio, width)
-    values = to_quantity(disp_px, options.quantity, focal, session.info.train_baseline_m)
-    encoded = encode_map(values, options.output_format, options.quantity)
+    disp_px, uncertainty_px = predict_maps(session, image, options.request)
+    encoded = render(image, disp_px, uncertainty_px, options.request, session.info).encoded
     return encoded.body, encoded.extension
+
+
+def predict_video(session: DepthSession, source: Path, output_dir: Path, options: PredictOptions) -> str:
+    """A video into output_dir (`service.video`); returns the name written. Raises ImageError, OSError."""
+    request = options.request
+    if options.mp4:
+        name = f"{source.stem}_{request.quantity.value}.mp4"
+        video_to_mp4(session, source, output_dir / name, request, options.max_pixels)
+        return name
+    if request.fmt is not OutputFormat.NPY:
+        raise ImageError(f"a video takes --format {MP4} or npy, not {request.fmt.value}")
+    video_to_npy(session, source, output_dir / source.stem, request, options.max_pixels)
+    return source.stem
 
 
 def run(session: DepthSession, sources: Sequence[Path], output_dir: Path, options: PredictOptions) -> int:
     """Predict every source into output_dir; returns the number of failures (each reported on stderr)."""
     failures = 0
     written: dict[str, Path] = {}
-    for source in tqdm(sources, desc=PROG, unit="image", file=sys.stderr):
+    for source in tqdm(sources, desc=PROG, unit="input", file=sys.stderr):
         try:
+            if is_video(source):
+                written[predict_video(session, source, output_dir, options)] = source
+                continue
+            if options.mp4:
+                raise ImageError(f"--format {MP4} takes videos, not images")
             body, extension = predict_file(session, source, options)
         except (ImageError, OSError) as exc:
             failures += 1
@@ -151,24 +186,38 @@ def run(session: DepthSession, sources: Sequence[Path], output_dir: Path, option
     return failures
 
 
+def _map_request(args: argparse.Namespace) -> MapRequest:
+    """The request of the command line; exits 2 with a one-line reason for bad camera values."""
+    if args.focal_px is not None and not (0 < args.focal_px < float("inf")):
+        fail(PROG, f"--focal-px must be positive, got {args.focal_px}", exit_code=2)
+    camera = Camera(args.focal_px, args.fx, args.fy, args.cx, args.cy, args.max_depth)
+    given = Intrinsics(*(1.0 if v is None else v for v in (camera.fx, camera.fy, camera.cx, camera.cy)))
+    try:
+        check_camera(given, camera.max_depth_m)
+    except ValueError as exc:
+        fail(PROG, str(exc), exit_code=2)
+    quantity = Quantity(args.quantity)
+    fmt = OutputFormat.COLORMAP if args.output_format == MP4 else OutputFormat(args.output_format)
+    if fmt is OutputFormat.PLY and quantity is Quantity.UNCERTAINTY:
+        fail(PROG, "--format ply takes --quantity disparity or depth, not uncertainty", exit_code=2)
+    return MapRequest(quantity, fmt, camera)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of `mrm-predict`; returns 1 if any input failed (bad arguments exit 2, a bad model 1)."""
     args = build_parser().parse_args(argv)
     setup_logging()
-    if args.focal_px is not None and args.focal_px <= 0:
-        fail(PROG, f"--focal-px must be positive, got {args.focal_px}", exit_code=2)
+    options = PredictOptions(_map_request(args), args.max_pixels, mp4=args.output_format == MP4)
     sources, unmatched = expand_inputs(args.inputs)
     for pattern in unmatched:
         sys.stderr.write(f"{PROG}: no image matches {pattern}\n")
     if not sources:
         fail(PROG, "no input images", exit_code=2)
-    options = PredictOptions(
-        Quantity(args.quantity), OutputFormat(args.output_format), args.focal_px, args.max_pixels
-    )
     try:
         session = load_session(args.model, SessionConfig(provider=args.provider, threads=args.threads))
+        check_request(options.request, session)
         args.output_dir.mkdir(parents=True, exist_ok=True)
-    except ModelLoadError as exc:
+    except (ModelLoadError, UnsupportedParameterError) as exc:
         fail(PROG, exc.detail)
     except OSError as exc:
         fail(PROG, f"cannot create {args.output_dir}: {exc}")
