@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import io
 import json
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -70,13 +71,23 @@ def kitti() -> tuple[bytes, np.ndarray]:
 @pytest.fixture(scope="module")
 def client(model_path: Path) -> Iterator[TestClient]:
     with TestClient(create_app(Settings(model_path=model_path, provider="cpu"))) as test_client:
+        _wait_ready(test_client)
         yield test_client
+
+
+def _wait_ready(client: TestClient) -> None:
+    """The model loads in the background at startup: wait for /readyz (at most 60 s)."""
+    deadline = time.monotonic() + 60
+    while client.get("/readyz").status_code != 200:
+        assert time.monotonic() < deadline, client.get("/readyz").text
+        time.sleep(0.05)
 
 
 @pytest.fixture(scope="module")
 def noflip_client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
     path = write_tiny_model(tmp_path_factory.mktemp("noflip") / "noflip.onnx", flip=False)
     with TestClient(create_app(Settings(model_path=path, provider="cpu"))) as test_client:
+        _wait_ready(test_client)
         yield test_client
 
 
