@@ -8,6 +8,8 @@ frame (KITTI 2015 000046_10, 1242x375, unless `--image`) through every configura
   inference precision hint f32 / bf16 (AMX where the CPU has it), set through the EP's `load_config`;
 - `cpu-int8`, `openvino-int8`, `openvino-int8-bf16`: a static QDQ int8 model (`--model-int8`) on the CPU EP,
   on OpenVINO with the non-quantized ops in f32, and on OpenVINO with them in bf16;
+- `cuda`, `tensorrt`: onnxruntime's CUDA EP, and its TensorRT EP with CUDA behind it (fp32 graph; the
+  `serve-gpu` extra's onnxruntime-gpu): "skipped, not available" where this onnxruntime build lacks them;
 
 each with every thread count of `--threads` and with the flip-averaging model (`--model`) and the single-pass
 model (`--model-noflip`) when given. `http` starts a real `mrm-serve` on 127.0.0.1 (default settings: the
@@ -52,7 +54,16 @@ import numpy as np
 
 from model.atomic import write_bytes_atomic
 from model.cli_common import CliError, OneLineArgumentParser
-from service.contract import CPU_EP, INPUT_NAME, OPENVINO_EP, OUTPUT_NAME, ContractError, parse_metadata
+from service.contract import (
+    CPU_EP,
+    CUDA_EP,
+    INPUT_NAME,
+    OPENVINO_EP,
+    OUTPUT_NAME,
+    TENSORRT_EP,
+    ContractError,
+    parse_metadata,
+)
 
 PROG = "mrm-bench"
 DATA_DIR = Path(__file__).resolve().parents[1] / "tests" / "data"
@@ -66,7 +77,11 @@ ENGINE_CONFIGS: dict[str, tuple[str, str | None, bool]] = {
     "cpu-int8": (CPU_EP, None, True),
     "openvino-int8": (OPENVINO_EP, "f32", True),
     "openvino-int8-bf16": (OPENVINO_EP, "bf16", True),
+    "cuda": (CUDA_EP, None, False),
+    "tensorrt": (TENSORRT_EP, None, False),
 }
+#: The providers that run nodes a configuration's provider cannot, in order (the CPU EP always last).
+FALLBACK_PROVIDERS: Mapping[str, tuple[str, ...]] = {TENSORRT_EP: (CUDA_EP,)}
 HTTP_CONFIG = "http"
 ALL_CONFIGS = (*ENGINE_CONFIGS, HTTP_CONFIG)
 REFERENCE_CONFIG = "cpu-fp32"
@@ -286,8 +301,10 @@ def make_session(model: Path, provider: str, precision_hint: str | None, threads
     options.inter_op_num_threads = 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.log_severity_level = 3
-    providers: list[Any] = [CPU_EP]
-    if provider == OPENVINO_EP:
+    providers: list[Any] = [provider, *FALLBACK_PROVIDERS.get(provider, ()), CPU_EP]
+    if provider == CPU_EP:
+        providers = [CPU_EP]
+    elif provider == OPENVINO_EP:
         providers = [(OPENVINO_EP, provider_options(provider, precision_hint, threads)), CPU_EP]
     session = ort.InferenceSession(str(model), options, providers=providers)
     if session.get_providers()[0] != provider:
@@ -322,7 +339,7 @@ def run_engine(
 ) -> tuple[Result, np.ndarray | None]:
     """Time configuration `name` on `model`; returns the result and the disparity it produced."""
     provider, hint, _ = ENGINE_CONFIGS[name]
-    base = Result(name, provider, name.split("-", 1)[1], threads, flip, str(model))
+    base = Result(name, provider, config_precision(name), threads, flip, str(model))
     try:
         start = time.perf_counter()
         session = make_session(model, provider, hint, threads)
@@ -345,6 +362,11 @@ def run_engine(
         max_abs_err_px=max_abs,
     )
     return result, disp_px
+
+
+def config_precision(name: str) -> str:
+    """The precision part of a configuration's name: "bf16" of `openvino-bf16`; fp32 for `cuda`/`tensorrt`."""
+    return name.split("-", 1)[1] if "-" in name else "fp32"
 
 
 def one_line(exc: BaseException) -> str:
@@ -538,7 +560,7 @@ def reference_disparity(model: Path, image: np.ndarray, threads: int) -> np.ndar
 
 def skipped(name: str, threads: int, flip: bool, reason: str) -> Result:
     provider = ENGINE_CONFIGS[name][0] if name in ENGINE_CONFIGS else "?"
-    precision = name.split("-", 1)[1] if name in ENGINE_CONFIGS else "service default"
+    precision = config_precision(name) if name in ENGINE_CONFIGS else "service default"
     return Result(name, provider, precision, threads, flip, "-", error=reason, status="skipped")
 
 

@@ -40,6 +40,7 @@ def load_configured_session(settings: Settings) -> DepthSession:
         precision=settings.precision,
         openvino_options=settings.openvino_options,
         session_config=settings.session_config,
+        cache_dir=settings.cache_dir,
     )
     return load_session(settings.model_path, config, warmup_runs=settings.warmup_runs)
 

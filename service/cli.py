@@ -21,7 +21,7 @@ from service.app import create_app
 from service.cli_common import OneLineArgumentParser, fail, setup_logging
 from service.logs import configure_logging
 from service.server import install_resource_error_filter, uvicorn_config
-from service.settings import Settings
+from service.settings import PROVIDERS, Settings
 
 PROG = "mrm-serve"
 
@@ -36,6 +36,7 @@ _FLAGS: dict[str, tuple[str, type, str]] = {
     "--max-concurrency": ("max_concurrency", int, "inferences at once (MRM_MAX_CONCURRENCY; 1)"),
     "--queue-size": ("queue_size", int, "requests waiting beyond those running (MRM_QUEUE_SIZE; 8)"),
     "--timeout-s": ("timeout_s", float, "queue wait + inference limit, seconds (MRM_TIMEOUT_S; 30)"),
+    "--cache-dir": ("cache_dir", Path, "compiled-model cache folder (MRM_CACHE_DIR; none)"),
     "--warmup-runs": ("warmup_runs", int, "inferences before ready (MRM_WARMUP_RUNS; 1)"),
     "--shutdown-timeout-s": (
         "shutdown_timeout_s",
@@ -51,9 +52,10 @@ def build_parser() -> argparse.ArgumentParser:
         parser.add_argument(flag, dest=field, type=kind, default=None, help=help_text)
     parser.add_argument(
         "--provider",
-        choices=("auto", "cpu", "openvino"),
+        choices=PROVIDERS,
         default=None,
-        help="execution provider (MRM_PROVIDER)",
+        help="execution provider (MRM_PROVIDER); cuda/tensorrt need the serve-gpu extra and fall back to "
+        "the CPU provider with a warning",
     )
     parser.add_argument(
         "--precision",

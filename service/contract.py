@@ -29,6 +29,8 @@ CHANNELS = 3
 
 CPU_EP = "CPUExecutionProvider"
 OPENVINO_EP = "OpenVINOExecutionProvider"
+CUDA_EP = "CUDAExecutionProvider"
+TENSORRT_EP = "TensorrtExecutionProvider"
 
 META_VERSION = "mrm.version"
 META_TRAINED = "mrm.trained"

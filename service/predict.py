@@ -24,7 +24,7 @@ from service.codec import OutputFormat, decode_image, encode_map
 from service.errors import ImageError, ModelLoadError
 from service.quantity import Quantity, default_focal_px, to_quantity
 from service.session import DepthSession, SessionConfig, load_session
-from service.settings import Settings
+from service.settings import PROVIDERS, Settings
 
 PROG = "mrm-predict"
 IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff"})
@@ -67,7 +67,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--focal-px", type=float, help="focal length for depth (default: training ratio x width)"
     )
     parser.add_argument(
-        "--provider", choices=("auto", "cpu", "openvino"), default="auto", help="(default auto)"
+        "--provider",
+        choices=PROVIDERS,
+        default="auto",
+        help="execution provider (default auto); cuda/tensorrt fall back to the CPU provider with a warning",
     )
     parser.add_argument("--threads", type=int, default=0, help="onnxruntime threads, 0 = all available cores")
     parser.add_argument(

@@ -22,9 +22,11 @@ import onnxruntime as ort
 
 from service.contract import (
     CPU_EP,
+    CUDA_EP,
     INPUT_NAME,
     OPENVINO_EP,
     OUTPUT_NAME,
+    TENSORRT_EP,
     ContractError,
     ModelInfo,
     check_io,
@@ -36,7 +38,11 @@ from service.settings import Precision, Provider
 
 log = logging.getLogger(__name__)
 
-_PROVIDER_NAMES = {"cpu": CPU_EP, "openvino": OPENVINO_EP}
+_PROVIDER_NAMES = {"cpu": CPU_EP, "openvino": OPENVINO_EP, "cuda": CUDA_EP, "tensorrt": TENSORRT_EP}
+#: GPU settings -> the provider chain handed to onnxruntime (CUDA takes what TensorRT cannot build), before
+#: the CPU EP. A GPU setting that cannot run falls back to the CPU EP with a warning instead of failing:
+#: the same image then serves on machines with and without a GPU.
+GPU_CHAINS: Mapping[str, tuple[str, ...]] = {"cuda": (CUDA_EP,), "tensorrt": (TENSORRT_EP, CUDA_EP)}
 #: Largest image side the OpenVINO EP compiles for (JPEG's limit; the service's max_pixels caps the area).
 MAX_SIDE = 65535
 #: CPU flags (/proc/cpuinfo) with which OpenVINO runs bf16 natively.
@@ -48,7 +54,8 @@ class SessionConfig:
     """How to run the model.
 
     `provider`: `auto` tries OpenVINO first and falls back to the plain CPU provider when it is absent or fails
-    to load or to run the warm-up; `openvino` fails instead of falling back. `threads`: intra-op threads of
+    to load or to run the warm-up; `openvino` fails instead of falling back; `cuda` / `tensorrt` fall back to
+    the CPU provider with one warning (`GPU_CHAINS`). `threads`: intra-op threads of
     either provider, 0 = the cores available. `precision`: OpenVINO's INFERENCE_PRECISION_HINT (auto = bf16
     where the CPU runs it natively, `resolve_precision`). `openvino_options`: OpenVINO EP provider options,
     overriding the service's (`openvino_provider_options`). `session_config`: onnxruntime session config
@@ -60,6 +67,8 @@ class SessionConfig:
     precision: Precision = "auto"
     openvino_options: Mapping[str, str] = field(default_factory=dict)
     session_config: Mapping[str, str] = field(default_factory=dict)
+    #: compiled-model cache folder (OpenVINO `cache_dir`, TensorRT engine cache); None = compile every start
+    cache_dir: Path | None = None
 
 
 def available_cores() -> int:
@@ -184,6 +193,17 @@ def _candidates(provider: Provider) -> list[str]:
     if provider == "auto":
         return [CPU_EP] if OPENVINO_EP not in available else [OPENVINO_EP, CPU_EP]
     name = _PROVIDER_NAMES[provider]
+    if provider in GPU_CHAINS:
+        if name in available:
+            return [name, CPU_EP]
+        log.warning(
+            "provider %r requested but this onnxruntime build has no %s (it offers %s): falling back to %s",
+            provider,
+            name,
+            available,
+            CPU_EP,
+        )
+        return [CPU_EP]
     if name not in available:
         raise ModelLoadError(f"provider {provider!r} requested but onnxruntime offers only {available}")
     return [name]
@@ -202,19 +222,32 @@ def _create(
     options.enable_mem_pattern = False
     for key, value in config.session_config.items():
         options.add_session_config_entry(key, value)
-    providers: Sequence[str | tuple[str, dict[str, str]]]
-    if provider == OPENVINO_EP:
-        ov_options = openvino_provider_options(threads, precision, config.openvino_options)
-        providers = [(OPENVINO_EP, ov_options), CPU_EP]
-    else:
-        providers = [CPU_EP]
+    providers = _provider_chain(provider, threads, precision, config)
     session = ort.InferenceSession(str(path), sess_options=options, providers=providers)
-    if provider not in session.get_providers():
-        # onnxruntime only logs a warning when a provider fails to start (bad options, missing libraries).
-        raise RuntimeError(
-            f"{provider} did not initialise (see onnxruntime's log above); providers {providers}"
-        )
+    started = session.get_providers()[0]
+    # onnxruntime only logs a warning when a provider fails to start (bad options, missing libraries).
+    if started != provider and not (provider == TENSORRT_EP and started == CUDA_EP):
+        raise RuntimeError(f"{provider} did not initialise (onnxruntime runs {session.get_providers()})")
+    if started != provider:
+        log.warning("%s did not initialise: running on its fallback %s", provider, started)
     return session
+
+
+def _provider_chain(
+    provider: str, threads: int, precision: str, config: SessionConfig
+) -> Sequence[str | tuple[str, dict[str, str]]]:
+    """What `ort.InferenceSession(providers=...)` gets to run on `provider`, the CPU EP last."""
+    if provider == OPENVINO_EP:
+        overrides = dict(config.openvino_options)
+        if config.cache_dir is not None:
+            overrides.setdefault("cache_dir", str(config.cache_dir))
+        return [(OPENVINO_EP, openvino_provider_options(threads, precision, overrides)), CPU_EP]
+    if provider == TENSORRT_EP:
+        trt: dict[str, str] = {}
+        if config.cache_dir is not None:
+            trt = {"trt_engine_cache_enable": "True", "trt_engine_cache_path": str(config.cache_dir)}
+        return [(TENSORRT_EP, trt), CUDA_EP, CPU_EP]
+    return [provider, CPU_EP] if provider == CUDA_EP else [CPU_EP]
 
 
 def _open(
@@ -239,6 +272,11 @@ def _open(
     return depth_session
 
 
+def one_line(exc: BaseException) -> str:
+    """An exception's message on one line (onnxruntime's span several), for a single log line."""
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
 def load_session(path: Path, config: SessionConfig, warmup_runs: int = 0) -> DepthSession:
     """Open `path` with the configured provider, check the model contract, warm up `warmup_runs` times.
 
@@ -259,7 +297,9 @@ def load_session(path: Path, config: SessionConfig, warmup_runs: int = 0) -> Dep
         except Exception as exc:  # onnxruntime raises its own exception types (Fail, InvalidProtobuf, ...)
             failures.append(f"{provider}: {exc}")
             short_failures.append(f"{provider}: {type(exc).__name__}")
-            log.warning("could not load %s with %s: %s", path, provider, exc)
+            log.warning(
+                "could not load %s with %s, trying the next provider: %s", path, provider, one_line(exc)
+            )
             continue
         if not depth_session.info.trained:
             log.warning(

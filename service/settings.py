@@ -12,7 +12,9 @@ from typing import Annotated, Literal
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-Provider = Literal["auto", "cpu", "openvino"]
+Provider = Literal["auto", "cpu", "openvino", "cuda", "tensorrt"]
+#: The `provider` values, in the order `--provider` lists them.
+PROVIDERS: tuple[Provider, ...] = ("auto", "cpu", "openvino", "cuda", "tensorrt")
 Precision = Literal["auto", "bf16", "f32"]
 LogFormat = Literal["text", "json"]
 
@@ -31,7 +33,11 @@ class Settings(BaseSettings):
     port: Annotated[int, Field(ge=0, le=65535, description="bind port")] = 8000
     threads: Annotated[int, Field(ge=0, description="onnxruntime threads; 0 = the cores available")] = 0
     provider: Annotated[
-        Provider, Field(description="auto = OpenVINO when it loads and runs, else the plain CPU provider")
+        Provider,
+        Field(
+            description="auto = OpenVINO when it loads and runs, else the plain CPU provider; cuda / tensorrt "
+            "(the serve-gpu extra) fall back to the CPU provider, with a warning, where they cannot run"
+        ),
     ] = "auto"
     precision: Annotated[
         Precision,
@@ -43,6 +49,13 @@ class Settings(BaseSettings):
         dict[str, str],
         Field(description="extra OpenVINO EP options (precision, num_streams, cache_dir, load_config, ...)"),
     ] = {}
+    cache_dir: Annotated[
+        Path | None,
+        Field(
+            description="compiled-model cache (OpenVINO's cache_dir, TensorRT's engine cache): a restart with "
+            "the same model and settings loads the compiled graph instead of compiling it again"
+        ),
+    ] = None
     session_config: Annotated[
         dict[str, str],
         Field(description="onnxruntime session config entries (session.intra_op.allow_spinning, ...)"),

@@ -185,3 +185,19 @@ def test_bad_arguments_exit_2_with_one_line(capsys) -> None:
 def test_missing_model_is_a_one_line_failure(tmp_path: Path, capsys) -> None:
     assert bench.main(["--model", str(tmp_path / "absent.onnx")]) == 1
     assert capsys.readouterr().err == f"mrm-bench: error: model not found: {tmp_path / 'absent.onnx'}\n"
+
+
+def test_gpu_configurations_report_not_available_without_a_gpu(models: dict[str, Path], capsys) -> None:
+    import onnxruntime as ort
+
+    status = bench.main(["--model", str(models["flip"]), "--configs", "cuda,tensorrt", "--json", *FAST])
+    rows = {r["config"]: r for r in json.loads(capsys.readouterr().out)["results"] if r["threads"] == 2}
+    available = ort.get_available_providers()
+    assert set(rows) == {"cuda", "tensorrt"}
+    for name, provider in (("cuda", "CUDAExecutionProvider"), ("tensorrt", "TensorrtExecutionProvider")):
+        row = rows[name]
+        assert (row["provider"], row["precision"]) == (provider, "fp32")
+        if provider not in available:
+            assert (row["status"], row["error"]) == ("skipped", f"{provider} not available")
+            assert row["median_s"] is None
+    assert status == (0 if all(r["status"] != "failed" for r in rows.values()) else 1)
