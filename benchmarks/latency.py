@@ -13,8 +13,10 @@ frame (KITTI 2015 000046_10, 1242x375, unless `--image`) through every configura
 
 each with every thread count of `--threads` and with the flip-averaging model (`--model`) and the single-pass
 model (`--model-noflip`) when given. `http` starts a real `mrm-serve` on 127.0.0.1 (default settings: the
-service picks its provider) with the flip model and POSTs the frame as a JPEG with httpx; its cold start is the
-time from process start to `/readyz` 200.
+service picks its provider) with the flip model and POSTs the frame file itself as multipart, asking for the
+service's default 16-bit PNG answer, each request followed by the same inference in this process: the `ovh ms`
+column is served p50 minus in-process p50 (HTTP, multipart, decode, encode, thread hops); its cold start is
+the time from process start to `/readyz` 200.
 
 Each figure: `--warmup` untimed runs (the first one's time is reported, OpenVINO compiles there), then
 `--runs` timed runs; median and p95 (nearest rank) in seconds.
@@ -120,6 +122,8 @@ class Result:
     floor_s: float | None = None
     rel_err: float | None = None
     max_abs_err_px: float | None = None
+    #: `http` only: served p50 - in-process p50 of the same inference (interleaved), seconds
+    overhead_s: float | None = None
     error: str | None = None  # why it did not run (status "failed" or "skipped")
     status: str = "ok"  # "ok", "failed" (it should have run) or "skipped" (not available here)
     extra: Mapping[str, Any] = field(default_factory=dict)
@@ -446,10 +450,46 @@ def serving(model: Path, port: int, env: Mapping[str, str], ready_timeout_s: flo
                 proc.wait()
 
 
+def time_interleaved(
+    served: Callable[[], Any], local: Callable[[], Any], warmup: int, runs: int, threads: int
+) -> tuple[Timing, Timing, Any]:
+    """`time_runs` of `served` and of `local`, one call of each in turn (a load spike hits both alike);
+    returns both timings (the first warm-up's time only in `served`'s) and the last output of `served`."""
+    start = time.perf_counter()
+    out = served()
+    first_s = time.perf_counter() - start
+    local()
+    for _ in range(warmup - 1):
+        out = served()
+        local()
+    served_s: list[float] = []
+    local_s: list[float] = []
+    cpu0, wall0 = time.process_time(), time.perf_counter()
+    for _ in range(runs):
+        start = time.perf_counter()
+        out = served()
+        middle = time.perf_counter()
+        local()
+        served_s.append(middle - start)
+        local_s.append(time.perf_counter() - middle)
+    cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
+    load = os.getloadavg()[0]
+    share = cpu / (wall * threads) if wall > 0 else 0.0
+    return Timing(tuple(served_s), first_s, share, load), Timing(tuple(local_s), 0.0, share, load), out
+
+
+def media_type(data: bytes) -> str:
+    """`image/<format>` of encoded image bytes (Pillow's identification), for the multipart part."""
+    from PIL import Image
+
+    with Image.open(io.BytesIO(data)) as img:
+        return f"image/{(img.format or 'octet-stream').lower()}"
+
+
 def run_http(
     model: Path,
     flip: bool,
-    jpeg: bytes,
+    upload: bytes,
     reference: np.ndarray | None,
     floor: Floor,
     threads: int,
@@ -457,28 +497,40 @@ def run_http(
     runs: int,
     ready_timeout_s: float,
 ) -> Result:
-    """POST /v1/depth?format=npy (raw JPEG body) to a fresh `mrm-serve`; the latency is the client's."""
+    """POST /v1/depth (multipart field `image`, 16-bit PNG answer: the service's defaults) to a fresh
+    `mrm-serve`, each request followed by the same inference in this process (`service.session` with the
+    service's default settings, on the decoded upload). The latency is the client's; the overhead, served p50
+    minus in-process p50, is what HTTP, multipart parsing, decoding, encoding and thread hops add. The error
+    figure comes from one more request for the float32 .npy answer."""
     import httpx
 
+    from service.session import SessionConfig, load_session
+
     base = Result(HTTP_CONFIG, "?", "service default", threads, flip, str(model))
+    files = {"image": ("frame", upload, media_type(upload))}
     try:
         port = free_port()
         with serving(model, port, {}, ready_timeout_s) as cold_start_s, httpx.Client(timeout=600.0) as client:
             info = client.get(f"http://127.0.0.1:{port}/v1/model").json()
             url = f"http://127.0.0.1:{port}/v1/depth"
-            headers = {"content-type": "image/jpeg"}
+            local = load_session(model, SessionConfig(threads=int(info.get("threads") or threads)))
+            image = decode_rgb(upload)
             inference_ms: list[float] = []
 
             def post() -> bytes:
-                response = client.post(url, params={"format": "npy"}, content=jpeg, headers=headers)
+                response = client.post(url, files=files)
                 response.raise_for_status()
                 inference_ms.append(float(response.headers.get("x-mrm-inference-ms", "nan")))
                 return response.content
 
-            timing, body = time_runs(post, warmup, runs, threads)
+            timing, local_timing, _ = time_interleaved(
+                post, lambda: local.predict(image), warmup, runs, threads
+            )
+            npy = client.post(url, params={"format": "npy"}, files=files)
+            npy.raise_for_status()
     except Exception as exc:  # startup, transport and HTTP errors all end this configuration
         return replace(base, error=one_line(exc), status="failed")
-    disp_px = np.load(io.BytesIO(body))
+    disp_px = np.load(io.BytesIO(npy.content))
     if reference is not None and disp_px.shape != reference.shape:
         return replace(
             base, error=f"response has shape {disp_px.shape}, expected {reference.shape}", status="failed"
@@ -493,10 +545,14 @@ def run_http(
         floor_s=floor.seconds(flip, threads),
         rel_err=rel,
         max_abs_err_px=max_abs,
+        overhead_s=timing.median_s - local_timing.median_s,
         extra={
             "cold_start_s": cold_start_s,
             "server_threads": info.get("threads"),
             "server_inference_median_s": float(np.median(server_ms)) / 1e3 if server_ms else None,
+            "in_process_samples_s": list(local_timing.samples_s),
+            "in_process_median_s": local_timing.median_s,
+            "in_process_provider": local.provider,
         },
     )
 
@@ -580,7 +636,7 @@ def run_bench(plan: Plan, command: str) -> Report:
         if model_net_size(plan.models[key])[1] != flip:
             raise CliError(f"{plan.models[key]}: mrm.flip does not match its role ({key})")
     image = read_image(plan.image_path)
-    jpeg = jpeg_bytes(image)
+    upload = plan.image_path.read_bytes()
     max_threads = max(plan.threads)
     available = ort.get_available_providers()
     floor = measure_floor(net_size, plan.threads, plan.gemm_size, plan.gemm_runs)
@@ -602,10 +658,10 @@ def run_bench(plan: Plan, command: str) -> Report:
             if console_script("mrm-serve") is None:
                 results.append(skipped(name, threads, flip, "mrm-serve is not installed"))
                 continue
-            http_ref = reference_disparity(fp32, decode_rgb(jpeg), max_threads)
+            http_ref = reference_disparity(fp32, decode_rgb(upload), max_threads)
             results.append(
                 run_http(
-                    fp32, flip, jpeg, http_ref, floor, threads, plan.warmup, plan.runs, plan.ready_timeout_s
+                    fp32, flip, upload, http_ref, floor, threads, plan.warmup, plan.runs, plan.ready_timeout_s
                 )
             )
             continue
@@ -671,7 +727,7 @@ def format_table(report: Report) -> str:
         )
     header = (
         f"{'config':<19}{'thr':>4}{'flip':>5}{'load s':>8}{'first s':>9}{'p50 s':>8}{'p95 s':>8}"
-        f"{'floor s':>9}{'p50/flr':>8}{'rel err':>9}{'max|e| px':>10}{'cpu':>5}{'load':>6}  note"
+        f"{'floor s':>9}{'p50/flr':>8}{'rel err':>9}{'max|e| px':>10}{'ovh ms':>8}{'cpu':>5}{'load':>6}  note"
     )
     lines += ["", header, "-" * len(header)]
     for r in report.results:
@@ -681,12 +737,14 @@ def format_table(report: Report) -> str:
             f"{r.config:<19}{r.threads:>4}{'on' if r.flip else 'off':>5}{_fmt(r.load_s, '8.2f')}"
             f"{_fmt(None if timing is None else timing.first_s, '9.3f')}{_fmt(r.median_s, '8.3f')}{_fmt(r.p95_s, '8.3f')}"
             f"{_fmt(r.floor_s, '9.3f')}{_fmt(r.ratio_to_floor, '8.2f')}{_fmt(r.rel_err, '9.2e')}"
-            f"{_fmt(r.max_abs_err_px, '10.2e')}{_fmt(None if timing is None else timing.cpu_share, '5.2f')}"
+            f"{_fmt(r.max_abs_err_px, '10.2e')}{_fmt(None if r.overhead_s is None else r.overhead_s * 1e3, '8.1f')}"
+            f"{_fmt(None if timing is None else timing.cpu_share, '5.2f')}"
             f"{_fmt(None if timing is None else timing.load_avg_1m, '6.1f')}  {note}"
         )
     lines.append(
         "rel err = mean|d - d_ref| / mean|d_ref| vs cpu-fp32 (same flip, most threads); cpu = CPU time / "
-        "(wall x threads) while timing (~1 uncontended); load = 1-min load average"
+        "(wall x threads) while timing (~1 uncontended); load = 1-min load average; ovh ms (http) = served p50 "
+        "- in-process p50 of the same inference, interleaved"
     )
     return "\n".join(lines) + "\n"
 

@@ -140,7 +140,7 @@ def test_http_path_runs_a_real_server(models: dict[str, Path]) -> None:
     result = bench.run_http(
         models["flip"],
         True,
-        bench.jpeg_bytes(bench.read_image(KITTI_LEFT)),
+        KITTI_LEFT.read_bytes(),
         None,
         bench.Floor(1.0, NET_SIZE, 128, {2: 1.0}, {2: (1.0,)}),
         2,
@@ -153,6 +153,9 @@ def test_http_path_runs_a_real_server(models: dict[str, Path]) -> None:
     assert result.load_s is not None and result.load_s > 0  # the cold start
     assert result.timing is not None and len(result.timing.samples_s) == 2
     assert result.rel_err == 0.0  # compared with itself when no reference is given
+    local_s = result.extra["in_process_samples_s"]
+    assert len(local_s) == 2 and result.extra["in_process_provider"] == result.provider
+    assert result.overhead_s == pytest.approx(result.timing.median_s - float(np.median(local_s)))
 
 
 def test_percentile_is_nearest_rank() -> None:
