@@ -22,6 +22,7 @@ from service.errors import (
     ImageTooSmallError,
     UnsupportedImageError,
 )
+from service.png16 import png16_bytes
 from service.quantity import Quantity
 
 # Pillow's JPEG opener also covers multi-picture (MPO) JPEGs from phones.
@@ -78,10 +79,11 @@ def decode_image(data: bytes, *, max_pixels: int, min_side_px: int = MIN_SIDE_PX
     with _open_checked(data, max_pixels, min_side_px) as image:
         try:
             image.load()
-            oriented = ImageOps.exif_transpose(image)
+            # in place: without an orientation tag, a copy would be made of the whole image for nothing
+            ImageOps.exif_transpose(image, in_place=True)
         except Exception as exc:  # Pillow's decoders raise many types on truncated or fuzzed data
             raise CorruptImageError(f"corrupt or truncated {image.format} image") from exc
-    return _to_rgb(oriented)
+        return _to_rgb(image)
 
 
 def peek_size(data: bytes, *, max_pixels: int, min_side_px: int = MIN_SIDE_PX) -> tuple[int, int]:
@@ -151,10 +153,7 @@ def encode_png16(values: np.ndarray) -> bytes:
     valid = np.isfinite(values) & (values > 0)
     scaled = np.where(valid, values, 0.0) * PNG_SCALE
     png16 = np.rint(np.clip(scaled, 0, _PNG_MAX)).astype(np.uint16)
-    buffer = io.BytesIO()
-    # compress_level 1: several times faster than the default 6, for files ~10 % larger.
-    Image.fromarray(png16).save(buffer, format="PNG", compress_level=1)
-    return buffer.getvalue()
+    return png16_bytes(png16)
 
 
 def encode_npy(values: np.ndarray) -> bytes:

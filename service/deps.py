@@ -58,29 +58,39 @@ def get_state(request: Request) -> ServiceState:
     return state
 
 
-StateDep = Annotated[ServiceState, Depends(get_state)]
-
-
-def get_settings(state: StateDep) -> Settings:
-    return state.settings
-
-
-def get_metrics(state: StateDep) -> ServiceMetrics:
-    return state.metrics
-
-
-def get_limiter(state: StateDep) -> InferenceLimiter:
-    return state.limiter
-
-
-def get_session(state: StateDep) -> DepthSession:
+def get_session(state: ServiceState) -> DepthSession:
     """The ready session, or ModelNotReadyError (503) with the reason it is not ready."""
     if state.session is None:
         raise state.not_ready()
     return state.session
 
 
-SettingsDep = Annotated[Settings, Depends(get_settings)]
-MetricsDep = Annotated[ServiceMetrics, Depends(get_metrics)]
-LimiterDep = Annotated[InferenceLimiter, Depends(get_limiter)]
-SessionDep = Annotated[DepthSession, Depends(get_session)]
+# The dependencies are coroutines: FastAPI runs a plain `def` dependency in its thread pool, a thread hop per
+# dependency per request for what is an attribute read.
+async def _state(request: Request) -> ServiceState:
+    return get_state(request)
+
+
+StateDep = Annotated[ServiceState, Depends(_state)]
+
+
+async def _settings(state: StateDep) -> Settings:
+    return state.settings
+
+
+async def _metrics(state: StateDep) -> ServiceMetrics:
+    return state.metrics
+
+
+async def _limiter(state: StateDep) -> InferenceLimiter:
+    return state.limiter
+
+
+async def _session(state: StateDep) -> DepthSession:
+    return get_session(state)
+
+
+SettingsDep = Annotated[Settings, Depends(_settings)]
+MetricsDep = Annotated[ServiceMetrics, Depends(_metrics)]
+LimiterDep = Annotated[InferenceLimiter, Depends(_limiter)]
+SessionDep = Annotated[DepthSession, Depends(_session)]
