@@ -2,7 +2,8 @@
 
 Each input `DIR/name.ext` gives `OUTPUT_DIR/name_<quantity>.<png|npy|json>` (`..._colormap.png` for the
 preview), written atomically. A file that cannot be read or decoded is reported on stderr and skipped; the
-exit status is 1 if any input failed, 0 otherwise.
+exit status is 1 if any input failed, 0 otherwise. The last line gives the images/s over the whole run;
+`--jobs N` is the throughput mode (`service.throughput`).
 """
 
 from __future__ import annotations
@@ -13,8 +14,10 @@ import logging
 import os
 import sys
 import tempfile
+import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 from tqdm import tqdm
@@ -25,6 +28,7 @@ from service.errors import ImageError, ModelLoadError
 from service.quantity import Quantity, default_focal_px, to_quantity
 from service.session import DepthSession, SessionConfig, load_session
 from service.settings import PROVIDERS, Settings
+from service.throughput import ordered_map
 
 PROG = "mrm-predict"
 IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff"})
@@ -73,6 +77,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="execution provider (default auto); cuda/tensorrt fall back to the CPU provider with a warning",
     )
     parser.add_argument("--threads", type=int, default=0, help="onnxruntime threads, 0 = all available cores")
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="images in flight at once (default 1: latency mode); N > 1 also runs N OpenVINO streams "
+        "sharing the threads: more images/s, the same outputs",
+    )
     parser.add_argument(
         "--max-pixels",
         type=int,
@@ -130,17 +141,22 @@ def predict_file(session: DepthSession, source: Path, options: PredictOptions) -
     return encoded.body, encoded.extension
 
 
-def run(session: DepthSession, sources: Sequence[Path], output_dir: Path, options: PredictOptions) -> int:
-    """Predict every source into output_dir; returns the number of failures (each reported on stderr)."""
+def run(
+    session: DepthSession, sources: Sequence[Path], output_dir: Path, options: PredictOptions, jobs: int = 1
+) -> int:
+    """Predict every source into output_dir, `jobs` files at once (`service.throughput`); returns the number
+    of failures (each reported on stderr)."""
     failures = 0
     written: dict[str, Path] = {}
-    for source in tqdm(sources, desc=PROG, unit="image", file=sys.stderr):
-        try:
-            body, extension = predict_file(session, source, options)
-        except (ImageError, OSError) as exc:
+    outcomes = ordered_map(
+        partial(predict_file, session, options=options), sources, jobs, (ImageError, OSError)
+    )
+    for source, outcome in tqdm(outcomes, desc=PROG, unit="image", total=len(sources), file=sys.stderr):
+        if isinstance(outcome, Exception):
             failures += 1
-            tqdm.write(f"{PROG}: skipped {source}: {getattr(exc, 'detail', exc)}", file=sys.stderr)
+            tqdm.write(f"{PROG}: skipped {source}: {getattr(outcome, 'detail', outcome)}", file=sys.stderr)
             continue
+        body, extension = outcome
         name = output_name(source, options, extension)
         if name in written:
             failures += 1
@@ -154,10 +170,18 @@ def run(session: DepthSession, sources: Sequence[Path], output_dir: Path, option
     return failures
 
 
+def throughput_note(images: int, seconds: float) -> str:
+    """`in 2.5 s (3.2 images/s)`, with a leading space: the rate over every input, failed ones included."""
+    rate = images / seconds if seconds > 0 else float("inf")
+    return f" in {seconds:.1f} s ({rate:.2f} images/s)"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of `mrm-predict`; returns 1 if any input failed (bad arguments exit 2, a bad model 1)."""
     args = build_parser().parse_args(argv)
     setup_logging()
+    if args.jobs < 1:
+        fail(PROG, f"--jobs must be at least 1, got {args.jobs}", exit_code=2)
     if args.focal_px is not None and args.focal_px <= 0:
         fail(PROG, f"--focal-px must be positive, got {args.focal_px}", exit_code=2)
     sources, unmatched = expand_inputs(args.inputs)
@@ -169,12 +193,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         Quantity(args.quantity), OutputFormat(args.output_format), args.focal_px, args.max_pixels
     )
     try:
-        session = load_session(args.model, SessionConfig(provider=args.provider, threads=args.threads))
+        config = SessionConfig(provider=args.provider, threads=args.threads, streams=args.jobs)
+        session = load_session(args.model, config)
         args.output_dir.mkdir(parents=True, exist_ok=True)
     except ModelLoadError as exc:
         fail(PROG, exc.detail)
     except OSError as exc:
         fail(PROG, f"cannot create {args.output_dir}: {exc}")
-    failed = run(session, sources, args.output_dir, options)
-    sys.stderr.write(f"{PROG}: wrote {len(sources) - failed} of {len(sources)} maps to {args.output_dir}\n")
+    start = time.perf_counter()
+    failed = run(session, sources, args.output_dir, options, args.jobs)
+    sys.stderr.write(
+        f"{PROG}: wrote {len(sources) - failed} of {len(sources)} maps to {args.output_dir}"
+        f"{throughput_note(len(sources), time.perf_counter() - start)}\n"
+    )
     return 1 if failed or unmatched else 0

@@ -69,6 +69,8 @@ class SessionConfig:
     session_config: Mapping[str, str] = field(default_factory=dict)
     #: compiled-model cache folder (OpenVINO `cache_dir`, TensorRT engine cache); None = compile every start
     cache_dir: Path | None = None
+    #: OpenVINO inference streams: 1 for latency; N to serve N concurrent `predict` calls in parallel
+    streams: int = 1
 
 
 def available_cores() -> int:
@@ -101,16 +103,20 @@ def resolve_precision(precision: Precision, flags: frozenset[str] | None = None)
 
 
 def openvino_provider_options(
-    threads: int, precision: str, overrides: Mapping[str, str] | None = None
+    threads: int, precision: str, overrides: Mapping[str, str] | None = None, streams: int = 1
 ) -> dict[str, str]:
     """The OpenVINO EP options the service (and `mrm-bench`) use: CPU device, `threads` threads in one stream
-    (latency, not throughput), the precision hint through `load_config`, batch fixed to 1 (module docstring);
-    `overrides` last."""
+    (latency, not throughput; `streams` > 1 shares them among that many parallel streams, also as NUM_STREAMS
+    in `load_config`, where plugin builds of the EP read it), the precision hint through `load_config`, batch
+    fixed to 1 (module docstring); `overrides` last."""
+    cpu_config = {"INFERENCE_PRECISION_HINT": precision}
+    if streams > 1:
+        cpu_config["NUM_STREAMS"] = str(streams)
     options = {
         "device_type": "CPU",
         "num_of_threads": str(threads),
-        "num_streams": "1",
-        "load_config": json.dumps({"CPU": {"INFERENCE_PRECISION_HINT": precision}}),
+        "num_streams": str(streams),
+        "load_config": json.dumps({"CPU": cpu_config}),
         "reshape_input": f"{INPUT_NAME}[1,1..{MAX_SIDE},1..{MAX_SIDE},3]",
     }
     options.update(overrides or {})
@@ -241,7 +247,8 @@ def _provider_chain(
         overrides = dict(config.openvino_options)
         if config.cache_dir is not None:
             overrides.setdefault("cache_dir", str(config.cache_dir))
-        return [(OPENVINO_EP, openvino_provider_options(threads, precision, overrides)), CPU_EP]
+        options = openvino_provider_options(threads, precision, overrides, config.streams)
+        return [(OPENVINO_EP, options), CPU_EP]
     if provider == TENSORRT_EP:
         trt: dict[str, str] = {}
         if config.cache_dir is not None:
