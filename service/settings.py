@@ -52,8 +52,8 @@ class Settings(BaseSettings):
     cache_dir: Annotated[
         Path | None,
         Field(
-            description="compiled-model cache (OpenVINO's cache_dir, TensorRT's engine cache): a restart with "
-            "the same model and settings loads the compiled graph instead of compiling it again"
+            description="compiled-model cache folder (OpenVINO's cache_dir, TensorRT's engine cache): a "
+            "restart with the same model and settings loads the compiled graph instead of building it"
         ),
     ] = None
     session_config: Annotated[
