@@ -60,15 +60,19 @@ def test_absent_gpu_provider_falls_back_to_cpu_with_one_warning(
 def test_gpu_provider_that_fails_to_start_falls_back_to_cpu_with_one_warning(
     model_path: Path, caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    if HAS_CUDA:
-        pytest.fail("this onnxruntime has a CUDA EP: the test needs one that cannot start it")
-    real = ort.get_available_providers()
-    monkeypatch.setattr(ort, "get_available_providers", lambda: [CUDA_EP, *real])
+    if HAS_CUDA:  # a CUDA build: a device that does not exist makes the CUDA EP fail to start
+        monkeypatch.setattr(
+            session_module, "_provider_chain", lambda *_: [(CUDA_EP, {"device_id": "999"}), CPU_EP]
+        )
+    else:  # listed as available, onnxruntime is asked for it and starts without it
+        real = ort.get_available_providers()
+        monkeypatch.setattr(ort, "get_available_providers", lambda: [CUDA_EP, *real])
     caplog.set_level(logging.WARNING, logger="service")
     session = load_session(model_path, SessionConfig(provider="cuda"), warmup_runs=1)
     assert session.providers == (CPU_EP,)
     (line,) = [w for w in _warnings(caplog) if "UNTRAINED" not in w]
-    assert f"with {CUDA_EP}, trying the next provider" in line and "did not initialise" in line
+    assert f"with {CUDA_EP}, trying the next provider" in line
+    assert HAS_CUDA or "did not initialise" in line
     assert "\n" not in line
 
 
@@ -88,8 +92,9 @@ def test_server_reports_the_cpu_provider_after_a_gpu_fallback(tmp_path: Path, mo
         info = proc.wait_until("/v1/model", 200).json()
     finally:
         proc.stop()
-    if HAS_CUDA:
-        pytest.fail("this onnxruntime has a CUDA EP: no fallback to observe")
-    assert (info["provider"], info["providers"]) == (CPU_EP, [CPU_EP])
     fallbacks = [line for line in proc.log().splitlines() if "falling back to" in line]
+    if HAS_CUDA and info["provider"] != CPU_EP:  # a GPU machine: TensorRT, or CUDA behind it, runs
+        assert info["provider"] in (TENSORRT_EP, CUDA_EP) and not fallbacks
+        return
+    assert (info["provider"], info["providers"]) == (CPU_EP, [CPU_EP])
     assert len(fallbacks) == 1 and "WARNING" in fallbacks[0] and TENSORRT_EP in fallbacks[0]
