@@ -4,7 +4,8 @@ Each input `DIR/name.ext` gives `OUTPUT_DIR/name_<quantity>.<png|npy|json>` (`..
 preview, `name_points.ply` for a point cloud), written atomically. A video input (`service.video`, needs
 opencv-python-headless) gives `name_<quantity>.mp4` with `--format mp4` (the input beside the colour-mapped map,
 2W x H, same frame rate) or `name/000000.npy`, ... with `--format npy`. A file that cannot be read or decoded is reported on stderr and skipped; the
-exit status is 1 if any input failed, 0 otherwise.
+exit status is 1 if any input failed, 0 otherwise. The last line gives the images/s over the whole run;
+`--jobs N` is the throughput mode (`service.throughput`).
 """
 
 from __future__ import annotations
@@ -15,8 +16,10 @@ import logging
 import os
 import sys
 import tempfile
+import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 from tqdm import tqdm
@@ -28,7 +31,8 @@ from service.errors import ImageError, ModelLoadError, UnsupportedParameterError
 from service.pointcloud import DEFAULT_MAX_DEPTH_M, Intrinsics, check_camera
 from service.quantity import Quantity
 from service.session import DepthSession, SessionConfig, load_session
-from service.settings import Settings
+from service.settings import PROVIDERS, Settings
+from service.throughput import ordered_map
 from service.video import VIDEO_SUFFIXES, is_video, video_to_mp4, video_to_npy
 
 PROG = "mrm-predict"
@@ -83,9 +87,19 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"ply: leave out points farther than this, metres (default {DEFAULT_MAX_DEPTH_M:g})",
     )
     parser.add_argument(
-        "--provider", choices=("auto", "cpu", "openvino"), default="auto", help="(default auto)"
+        "--provider",
+        choices=PROVIDERS,
+        default="auto",
+        help="execution provider (default auto); cuda/tensorrt fall back to the CPU provider with a warning",
     )
     parser.add_argument("--threads", type=int, default=0, help="onnxruntime threads, 0 = all available cores")
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="images in flight at once (default 1: latency mode); N > 1 also runs N OpenVINO streams "
+        "sharing the threads: more images/s, the same outputs",
+    )
     parser.add_argument(
         "--max-pixels",
         type=int,
@@ -157,22 +171,36 @@ def predict_video(session: DepthSession, source: Path, output_dir: Path, options
     return source.stem
 
 
-def run(session: DepthSession, sources: Sequence[Path], output_dir: Path, options: PredictOptions) -> int:
-    """Predict every source into output_dir; returns the number of failures (each reported on stderr)."""
+def _predict_source(
+    session: DepthSession, options: PredictOptions, output_dir: Path, source: Path
+) -> tuple[bytes, str] | str:
+    """An image's encoded (body, extension), or the name a video was written under. Raises ImageError, OSError."""
+    if is_video(source):
+        return predict_video(session, source, output_dir, options)
+    if options.mp4:
+        raise ImageError(f"--format {MP4} takes videos, not images")
+    return predict_file(session, source, options)
+
+
+def run(
+    session: DepthSession, sources: Sequence[Path], output_dir: Path, options: PredictOptions, jobs: int = 1
+) -> int:
+    """Predict every source into output_dir, `jobs` files at once (`service.throughput`); returns the number
+    of failures (each reported on stderr)."""
     failures = 0
     written: dict[str, Path] = {}
-    for source in tqdm(sources, desc=PROG, unit="input", file=sys.stderr):
-        try:
-            if is_video(source):
-                written[predict_video(session, source, output_dir, options)] = source
-                continue
-            if options.mp4:
-                raise ImageError(f"--format {MP4} takes videos, not images")
-            body, extension = predict_file(session, source, options)
-        except (ImageError, OSError) as exc:
+    outcomes = ordered_map(
+        partial(_predict_source, session, options, output_dir), sources, jobs, (ImageError, OSError)
+    )
+    for source, outcome in tqdm(outcomes, desc=PROG, unit="input", total=len(sources), file=sys.stderr):
+        if isinstance(outcome, Exception):
             failures += 1
-            tqdm.write(f"{PROG}: skipped {source}: {getattr(exc, 'detail', exc)}", file=sys.stderr)
+            tqdm.write(f"{PROG}: skipped {source}: {getattr(outcome, 'detail', outcome)}", file=sys.stderr)
             continue
+        if isinstance(outcome, str):  # a video, already written
+            written[outcome] = source
+            continue
+        body, extension = outcome
         name = output_name(source, options, extension)
         if name in written:
             failures += 1
@@ -203,10 +231,18 @@ def _map_request(args: argparse.Namespace) -> MapRequest:
     return MapRequest(quantity, fmt, camera)
 
 
+def throughput_note(images: int, seconds: float) -> str:
+    """`in 2.5 s (3.2 images/s)`, with a leading space: the rate over every input, failed ones included."""
+    rate = images / seconds if seconds > 0 else float("inf")
+    return f" in {seconds:.1f} s ({rate:.2f} images/s)"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of `mrm-predict`; returns 1 if any input failed (bad arguments exit 2, a bad model 1)."""
     args = build_parser().parse_args(argv)
     setup_logging()
+    if args.jobs < 1:
+        fail(PROG, f"--jobs must be at least 1, got {args.jobs}", exit_code=2)
     options = PredictOptions(_map_request(args), args.max_pixels, mp4=args.output_format == MP4)
     sources, unmatched = expand_inputs(args.inputs)
     for pattern in unmatched:
@@ -214,13 +250,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not sources:
         fail(PROG, "no input images", exit_code=2)
     try:
-        session = load_session(args.model, SessionConfig(provider=args.provider, threads=args.threads))
+        config = SessionConfig(provider=args.provider, threads=args.threads, streams=args.jobs)
+        session = load_session(args.model, config)
         check_request(options.request, session)
         args.output_dir.mkdir(parents=True, exist_ok=True)
     except (ModelLoadError, UnsupportedParameterError) as exc:
         fail(PROG, exc.detail)
     except OSError as exc:
         fail(PROG, f"cannot create {args.output_dir}: {exc}")
-    failed = run(session, sources, args.output_dir, options)
-    sys.stderr.write(f"{PROG}: wrote {len(sources) - failed} of {len(sources)} maps to {args.output_dir}\n")
+    start = time.perf_counter()
+    failed = run(session, sources, args.output_dir, options, args.jobs)
+    sys.stderr.write(
+        f"{PROG}: wrote {len(sources) - failed} of {len(sources)} maps to {args.output_dir}"
+        f"{throughput_note(len(sources), time.perf_counter() - start)}\n"
+    )
     return 1 if failed or unmatched else 0

@@ -140,7 +140,7 @@ def test_http_path_runs_a_real_server(models: dict[str, Path]) -> None:
     result = bench.run_http(
         models["flip"],
         True,
-        bench.jpeg_bytes(bench.read_image(KITTI_LEFT)),
+        KITTI_LEFT.read_bytes(),
         None,
         bench.Floor(1.0, NET_SIZE, 128, {2: 1.0}, {2: (1.0,)}),
         2,
@@ -153,6 +153,9 @@ def test_http_path_runs_a_real_server(models: dict[str, Path]) -> None:
     assert result.load_s is not None and result.load_s > 0  # the cold start
     assert result.timing is not None and len(result.timing.samples_s) == 2
     assert result.rel_err == 0.0  # compared with itself when no reference is given
+    local_s = result.extra["in_process_samples_s"]
+    assert len(local_s) == 2 and result.extra["in_process_provider"] == result.provider
+    assert result.overhead_s == pytest.approx(result.timing.median_s - float(np.median(local_s)))
 
 
 def test_percentile_is_nearest_rank() -> None:
@@ -185,3 +188,19 @@ def test_bad_arguments_exit_2_with_one_line(capsys) -> None:
 def test_missing_model_is_a_one_line_failure(tmp_path: Path, capsys) -> None:
     assert bench.main(["--model", str(tmp_path / "absent.onnx")]) == 1
     assert capsys.readouterr().err == f"mrm-bench: error: model not found: {tmp_path / 'absent.onnx'}\n"
+
+
+def test_gpu_configurations_report_not_available_without_a_gpu(models: dict[str, Path], capsys) -> None:
+    import onnxruntime as ort
+
+    status = bench.main(["--model", str(models["flip"]), "--configs", "cuda,tensorrt", "--json", *FAST])
+    rows = {r["config"]: r for r in json.loads(capsys.readouterr().out)["results"] if r["threads"] == 2}
+    available = ort.get_available_providers()
+    assert set(rows) == {"cuda", "tensorrt"}
+    for name, provider in (("cuda", "CUDAExecutionProvider"), ("tensorrt", "TensorrtExecutionProvider")):
+        row = rows[name]
+        assert (row["provider"], row["precision"]) == (provider, "fp32")
+        if provider not in available:
+            assert (row["status"], row["error"]) == ("skipped", f"{provider} not available")
+            assert row["median_s"] is None
+    assert status == (0 if all(r["status"] != "failed" for r in rows.values()) else 1)
