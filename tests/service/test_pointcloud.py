@@ -161,6 +161,7 @@ def test_bad_ply_parameters_are_a_422_with_a_string_detail(client: TestClient, k
 def test_ply_counts_against_max_output_bytes(model_path: Path, kitti) -> None:
     settings = Settings(model_path=model_path, provider="cpu", max_output_bytes=1_000_000)
     with TestClient(create_app(settings)) as small:
+        _wait_ready(small)
         response = post(small, kitti[0], "format=ply")
         assert response.status_code == 413 and "max_output_bytes" in response.json()["detail"]
         assert post(small, kitti[0], "format=png").status_code == 200
