@@ -24,7 +24,6 @@ import asyncio
 import itertools
 import json
 import os
-import signal
 import subprocess
 import sys
 import threading
@@ -38,7 +37,7 @@ from typing import Any
 import httpx
 from tqdm import tqdm
 
-from benchmarks.latency import console_script, decode_rgb, free_port, jpeg_bytes, percentile
+from benchmarks.latency import console_script, decode_rgb, free_port, jpeg_bytes, percentile, stop_server
 from model.cli_common import CliError, OneLineArgumentParser
 
 PROG = "python -m benchmarks.scaling"
@@ -160,7 +159,7 @@ def replicas(
         yield started
     finally:
         for replica in started:
-            _stop(replica.process)
+            stop_server(replica.process)
 
 
 def _wait_ready(replica: Replica, ready_s: float) -> None:
@@ -177,16 +176,6 @@ def _wait_ready(replica: Replica, ready_s: float) -> None:
             pass
         time.sleep(0.1)
     raise CliError(f"mrm-serve on port {replica.port} not ready after {ready_s:.0f} s")
-
-
-def _stop(process: subprocess.Popen[bytes]) -> None:
-    if process.poll() is None:
-        process.send_signal(signal.SIGTERM)
-        try:
-            process.wait(timeout=60)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
 
 
 def peak_rss_mib(pid: int) -> float:
