@@ -9,7 +9,6 @@ middleware give before any route runs (the body limit's early 413).
 
 from __future__ import annotations
 
-import json
 import re
 import uuid
 from contextvars import ContextVar
@@ -19,7 +18,6 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 HEADER = "X-Request-Id"
 _HEADER_KEY = HEADER.lower().encode("latin-1")
 _SANE_ID = re.compile(r"[\x21-\x7e]{1,128}")
-_INTERNAL_ERROR = json.dumps({"detail": "internal server error"}).encode("utf-8")
 
 _current: ContextVar[str | None] = ContextVar("mrm_request_id", default=None)
 
@@ -46,8 +44,8 @@ def _header(scope: Scope) -> str | None:
 class RequestIdMiddleware:
     """Pure ASGI middleware: assigns the request id, exposes it to logs, adds it to the response headers.
 
-    A request whose app raises before answering gets a JSON 500 from here, so that it too carries the id
-    (the exception still propagates to the server's error handling and log).
+    It wraps `service.guard.ResponseGuardMiddleware`, the one last resort that answers (and logs once) a request
+    whose app raised, so that answer carries the id too.
     """
 
     def __init__(self, app: ASGIApp) -> None:
@@ -63,28 +61,11 @@ class RequestIdMiddleware:
         _current.set(request_id)
         scope.setdefault("state", {})["request_id"] = request_id
         id_header = (_HEADER_KEY, request_id.encode("latin-1"))
-        started = False
 
         async def send_with_id(message: Message) -> None:
-            nonlocal started
             if message["type"] == "http.response.start":
-                started = True
                 headers = [item for item in message.get("headers", []) if item[0].lower() != _HEADER_KEY]
                 message = {**message, "headers": [*headers, id_header]}
             await send(message)
 
-        try:
-            await self.app(scope, receive, send_with_id)
-        except Exception:
-            if not started:
-                await _send_internal_error(send_with_id)
-            raise
-
-
-async def _send_internal_error(send: Send) -> None:
-    headers = [
-        (b"content-type", b"application/json"),
-        (b"content-length", str(len(_INTERNAL_ERROR)).encode("ascii")),
-    ]
-    await send({"type": "http.response.start", "status": 500, "headers": headers})
-    await send({"type": "http.response.body", "body": _INTERNAL_ERROR})
+        await self.app(scope, receive, send_with_id)
