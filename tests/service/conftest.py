@@ -15,6 +15,7 @@ import sys
 import time
 import zlib
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -266,10 +267,21 @@ def start_server(log_dir: Path, *args: str, env: dict[str, str] | None = None) -
     return ServerProcess(process, f"http://127.0.0.1:{port}", log_path, handle)
 
 
+@contextmanager
+def ready_server(log_dir: Path, *args: str, env: dict[str, str] | None = None) -> Iterator[ServerProcess]:
+    """`start_server(...)` waited on until /readyz is 200, stopped on exit."""
+    proc = start_server(log_dir, *args, env=env)
+    try:
+        proc.wait_until("/readyz", 200)
+        yield proc
+    finally:
+        proc.stop()
+
+
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory, model_path: Path) -> Iterator[ServerProcess]:
     """One ready `mrm-serve` on the real model (CPU provider, small upload limit, a bounded queue)."""
-    proc = start_server(
+    with ready_server(
         tmp_path_factory.mktemp("server"),
         "--model",
         str(model_path),
@@ -281,9 +293,5 @@ def server(tmp_path_factory: pytest.TempPathFactory, model_path: Path) -> Iterat
         "1",
         "--queue-size",
         "2",
-    )
-    try:
-        proc.wait_until("/readyz", 200)
+    ) as proc:
         yield proc
-    finally:
-        proc.stop()

@@ -32,7 +32,13 @@ from service.inference import InferenceLimiter
 from service.server import ResourceErrorFilter, connection_cap
 from service.session import DepthSession
 from service.settings import Settings
-from tests.service.conftest import SERVE, ServerProcess, free_port, png_bomb_header, start_server
+from tests.service.conftest import (
+    SERVE,
+    ServerProcess,
+    free_port,
+    png_bomb_header,
+    ready_server,
+)
 from tests.service.live import (
     Gate,
     live_app,
@@ -70,14 +76,10 @@ def guarded(tmp_path_factory: pytest.TempPathFactory, model_path: Path) -> Itera
         "MRM_KEEP_ALIVE_TIMEOUT_S": "1",
         "MRM_MAX_CONNECTIONS": "8",
     }
-    proc = start_server(
+    with ready_server(
         tmp_path_factory.mktemp("guarded"), "--model", str(model_path), "--provider", "cpu", env=env
-    )
-    try:
-        proc.wait_until("/readyz", 200)
+    ) as proc:
         yield proc
-    finally:
-        proc.stop()
 
 
 # 1. memory: decode, infer and encode under the admission bound; capped npy/json answers

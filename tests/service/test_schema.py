@@ -17,12 +17,12 @@ from schemathesis import APIOperation
 from schemathesis.checks import not_a_server_error
 from schemathesis.specs.openapi.checks import content_type_conformance, response_schema_conformance
 
-from tests.service.conftest import ServerProcess, start_server
+from tests.service.conftest import ServerProcess, ready_server
 
 
 @pytest.fixture(scope="module")
 def live_server(tmp_path_factory: pytest.TempPathFactory, model_path: Path) -> Iterator[ServerProcess]:
-    proc = start_server(
+    with ready_server(
         tmp_path_factory.mktemp("schema"),
         "--model",
         str(model_path),
@@ -32,12 +32,8 @@ def live_server(tmp_path_factory: pytest.TempPathFactory, model_path: Path) -> I
         "1",
         "--queue-size",
         "32",
-    )
-    try:
-        proc.wait_until("/readyz", 200)
+    ) as proc:
         yield proc
-    finally:
-        proc.stop()
 
 
 @settings(

@@ -20,7 +20,13 @@ from PIL import Image
 from tritonclient.utils import InferenceServerException
 
 from tests.conftest import KITTI_LEFT
-from tests.service.conftest import ServerProcess, png_bomb_header, reference_disparity, start_server
+from tests.service.conftest import (
+    ServerProcess,
+    png_bomb_header,
+    ready_server,
+    reference_disparity,
+    start_server,
+)
 
 MODEL = "monoresmatch"
 UPLOAD_LIMIT = 4 * 1024 * 1024
@@ -30,17 +36,13 @@ MAX_PIXELS = 600_000  # the KITTI frame (465,750 px) fits; an 800x800 image does
 @pytest.fixture(scope="module")
 def v2_server(tmp_path_factory: pytest.TempPathFactory, model_path: Path) -> Iterator[ServerProcess]:
     """A ready `mrm-serve` (CPU provider, JSON logs, a 1-run + 1-waiting queue, a small pixel cap)."""
-    proc = start_server(
+    with ready_server(
         tmp_path_factory.mktemp("v2"),
         *("--model", str(model_path), "--provider", "cpu", "--max-upload-bytes", str(UPLOAD_LIMIT)),
         *("--max-pixels", str(MAX_PIXELS), "--max-concurrency", "1", "--queue-size", "1"),
         env={"MRM_LOG_FORMAT": "json"},
-    )
-    try:
-        proc.wait_until("/readyz", 200)
+    ) as proc:
         yield proc
-    finally:
-        proc.stop()
 
 
 @pytest.fixture()
