@@ -86,7 +86,6 @@ ENGINE_CONFIGS: dict[str, tuple[str, str | None, bool]] = {
 FALLBACK_PROVIDERS: Mapping[str, tuple[str, ...]] = {TENSORRT_EP: (CUDA_EP,)}
 HTTP_CONFIG = "http"
 ALL_CONFIGS = (*ENGINE_CONFIGS, HTTP_CONFIG)
-REFERENCE_CONFIG = "cpu-fp32"
 
 
 @dataclass(frozen=True)

@@ -80,8 +80,7 @@ class FetchResult:
     checkpoint: Path
     source_sha256: str
     origin: str
-    exported: bool  # False: the files were already up to date
-    report: ExportReport | None = None  # when exported
+    report: ExportReport | None = None  # None: the files were already up to date, nothing exported
 
 
 def cache_root() -> Path:
@@ -407,7 +406,7 @@ def fetch_model(
     artefact = obtain(model, source, cache)
     onnx_path, pt_path = output_dir / f"{model.name}.onnx", output_dir / f"{model.name}.pt"
     if not force and is_up_to_date(onnx_path, pt_path, artefact.sha256, net_size, flip):
-        return FetchResult(onnx_path, pt_path, artefact.sha256, artefact.origin, exported=False)
+        return FetchResult(onnx_path, pt_path, artefact.sha256, artefact.origin)
     (cache / "work").mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix=f"{model.name}-", dir=cache / "work") as work:
         prefix = locate_checkpoint(unpack(artefact, Path(work)), artefact.origin)
@@ -432,4 +431,4 @@ def fetch_model(
                 verify_images=verify_images,
                 extra_metadata={"mrm.source_sha256": artefact.sha256},
             )
-    return FetchResult(onnx_path, pt_path, artefact.sha256, artefact.origin, exported=True, report=report)
+    return FetchResult(onnx_path, pt_path, artefact.sha256, artefact.origin, report=report)
