@@ -11,7 +11,6 @@ import io
 import shutil
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -27,7 +26,7 @@ from service.session import CPU_EP, OPENVINO_EP, SessionConfig, load_session
 from service.settings import Settings
 from tests.conftest import KITTI_LEFT
 from tests.export.test_onnx_export import write_he_checkpoint
-from tests.service.conftest import start_server
+from tests.service.conftest import start_server, wait_ready
 from tests.service.live import png_bytes
 
 NET_SIZE = (64, 128)
@@ -97,9 +96,7 @@ def test_the_export_serves_its_uncertainty(exported: Path, kitti_rgb: np.ndarray
 @pytest.fixture(scope="module")
 def client(exported: Path) -> Iterator[TestClient]:
     with TestClient(create_app(Settings(model_path=exported, provider="cpu"))) as test_client:
-        deadline = time.monotonic() + 120
-        while test_client.get("/readyz").status_code != 200 and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_ready(test_client, timeout_s=120)
         yield test_client
 
 

@@ -23,6 +23,7 @@ import httpx
 import numpy as np
 import onnxruntime as ort
 import pytest
+from fastapi.testclient import TestClient
 from PIL import Image
 
 from tests.conftest import DATA, KITTI_LEFT, REPO
@@ -265,6 +266,16 @@ def start_server(log_dir: Path, *args: str, env: dict[str, str] | None = None) -
         cwd=REPO,
     )
     return ServerProcess(process, f"http://127.0.0.1:{port}", log_path, handle)
+
+
+def wait_ready(client: TestClient, timeout_s: float = 60) -> None:
+    """Wait until the app's /readyz is 200 (the model loads in the background at startup); fail after timeout_s."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if client.get("/readyz").status_code == 200:
+            return
+        time.sleep(0.02)
+    raise AssertionError(f"not ready: {client.get('/readyz').json()}")
 
 
 @contextmanager

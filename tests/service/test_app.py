@@ -20,25 +20,22 @@ from PIL import Image
 from service.app import create_app, load_configured_session
 from service.session import DepthSession
 from service.settings import Settings
-from tests.service.conftest import ODD_VALID_IMAGES, ReferenceDisparities, Variant, png_bomb_header
+from tests.service.conftest import (
+    ODD_VALID_IMAGES,
+    ReferenceDisparities,
+    Variant,
+    png_bomb_header,
+    wait_ready,
+)
 
 UPLOAD_LIMIT = 4 * 1024 * 1024
-
-
-def _wait_ready(client: TestClient, timeout_s: float = 60) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if client.get("/readyz").status_code == 200:
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"not ready: {client.get('/readyz').json()}")
 
 
 @pytest.fixture(scope="module")
 def client(model_path: Path) -> Iterator[TestClient]:
     settings = Settings(model_path=model_path, provider="cpu", max_upload_bytes=UPLOAD_LIMIT)
     with TestClient(create_app(settings)) as test_client:
-        _wait_ready(test_client)
+        wait_ready(test_client)
         yield test_client
 
 
@@ -208,7 +205,7 @@ def test_trained_model_has_no_warning(model_path: Path, tmp_path: Path, variants
     trained_path = tmp_path / "trained.onnx"
     onnx.save(model, str(trained_path))
     with TestClient(create_app(Settings(model_path=trained_path, provider="cpu"))) as trained:
-        _wait_ready(trained)
+        wait_ready(trained)
         assert trained.get("/v1/model").json()["warning"] is None
         response = _post(trained, variants["kitti.jpg"])
         assert response.headers["x-mrm-model-trained"] == "true"
@@ -263,7 +260,7 @@ def test_readyz_is_503_until_loading_and_warm_up_finish(
         assert response.status_code == 503 and "loading" in response.json()["detail"]
         assert "mrm_model_ready 0.0" in gated.get("/metrics").text
         release.set()
-        _wait_ready(gated)
+        wait_ready(gated)
         assert _post(gated, variants["kitti.jpg"]).status_code == 200
 
 
@@ -282,7 +279,7 @@ def test_a_missing_model_is_reported_by_readyz(tmp_path: Path) -> None:
 def test_inference_over_timeout_is_504(model_path: Path, variants: dict[str, Variant]) -> None:
     settings = Settings(model_path=model_path, provider="cpu", timeout_s=0.001)
     with TestClient(create_app(settings)) as slow:
-        _wait_ready(slow)
+        wait_ready(slow)
         response = _post(slow, variants["kitti.png"])
         assert response.status_code == 504
         assert "timeout_s=0.001" in response.json()["detail"]

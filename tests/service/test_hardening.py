@@ -38,6 +38,7 @@ from tests.service.conftest import (
     free_port,
     png_bomb_header,
     ready_server,
+    wait_ready,
 )
 from tests.service.live import (
     Gate,
@@ -53,17 +54,11 @@ from tests.service.live import (
 SMALL_PNG = png_bytes(64, 48, value=90)
 
 
-def _wait_ready(client: TestClient) -> None:
-    assert wait_for(lambda: client.get("/readyz").status_code == 200, timeout_s=60), client.get(
-        "/readyz"
-    ).text
-
-
 @pytest.fixture(scope="module")
 def client(model_path: Path) -> Iterator[TestClient]:
     settings = model_settings(model_path, max_output_bytes=1024 * 1024)
     with TestClient(create_app(settings)) as test_client:
-        _wait_ready(test_client)
+        wait_ready(test_client)
         yield test_client
 
 

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import io
 import json
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -22,6 +21,7 @@ from service.pointcloud import Intrinsics, point_cloud
 from service.predict import main as predict_main
 from service.settings import Settings
 from tests.conftest import KITTI_LEFT
+from tests.service.conftest import wait_ready
 from tests.tiny_onnx import tiny_disparity, tiny_uncertainty, write_tiny_model
 
 BASELINE_M, FOCAL_RATIO = 0.54, 0.58  # tests.tiny_onnx's metadata
@@ -71,23 +71,15 @@ def kitti() -> tuple[bytes, np.ndarray]:
 @pytest.fixture(scope="module")
 def client(model_path: Path) -> Iterator[TestClient]:
     with TestClient(create_app(Settings(model_path=model_path, provider="cpu"))) as test_client:
-        _wait_ready(test_client)
+        wait_ready(test_client)
         yield test_client
-
-
-def _wait_ready(client: TestClient) -> None:
-    """The model loads in the background at startup: wait for /readyz (at most 60 s)."""
-    deadline = time.monotonic() + 60
-    while client.get("/readyz").status_code != 200:
-        assert time.monotonic() < deadline, client.get("/readyz").text
-        time.sleep(0.05)
 
 
 @pytest.fixture(scope="module")
 def noflip_client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
     path = write_tiny_model(tmp_path_factory.mktemp("noflip") / "noflip.onnx", flip=False)
     with TestClient(create_app(Settings(model_path=path, provider="cpu"))) as test_client:
-        _wait_ready(test_client)
+        wait_ready(test_client)
         yield test_client
 
 
@@ -161,7 +153,7 @@ def test_bad_ply_parameters_are_a_422_with_a_string_detail(client: TestClient, k
 def test_ply_counts_against_max_output_bytes(model_path: Path, kitti) -> None:
     settings = Settings(model_path=model_path, provider="cpu", max_output_bytes=1_000_000)
     with TestClient(create_app(settings)) as small:
-        _wait_ready(small)
+        wait_ready(small)
         response = post(small, kitti[0], "format=ply")
         assert response.status_code == 413 and "max_output_bytes" in response.json()["detail"]
         assert post(small, kitti[0], "format=png").status_code == 200
