@@ -7,8 +7,10 @@
 #
 # Settings are MRM_* environment variables (MRM_PORT, MRM_THREADS, MRM_PROVIDER, MRM_MAX_UPLOAD_BYTES, ...).
 
-# ---- Stage 1, optional: one of the authors' released models -> /out/monoresmatch.onnx (`mrm-weights fetch`).
+# ---- Stage 1, optional: one of the authors' released models -> /out/NAME.onnx (`mrm-weights fetch`), int8 with
+# its OpenVINO IR NAME.xml + NAME.bin beside it unless QUANTIZE is empty.
 #   --build-arg WEIGHTS=NAME                    download NAME from Google Drive (names: `mrm-weights list`)
+#   --build-arg QUANTIZE=                       export the fp32 graph instead of int8
 #   --build-arg WEIGHTS_SOURCE=path/in/context  with WEIGHTS=NAME: that zip / tar / folder of the build context
 #                                               instead (not under a folder .dockerignore leaves out)
 #   --build-arg WEIGHTS_NET_SIZE=HxW            network input size (default 384x1280)
@@ -17,6 +19,7 @@ FROM python:3.11-slim AS weights
 ARG WEIGHTS=""
 ARG WEIGHTS_SOURCE=""
 ARG WEIGHTS_NET_SIZE=384x1280
+ARG QUANTIZE=int8
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
@@ -37,8 +40,11 @@ RUN set -eu; mkdir -p /out; \
     python -m pip install "torch==2.13.0"; \
     python -m pip install -e "/src[weights]"; \
     if [ -n "$WEIGHTS_SOURCE" ]; then set -- --source /tmp/weights-source; else set --; fi; \
+    if [ -n "$QUANTIZE" ]; then set -- "$@" --quantize "$QUANTIZE"; fi; \
     mrm-weights fetch "$WEIGHTS" --output-dir /tmp/models --net-size "$WEIGHTS_NET_SIZE" "$@"; \
-    mv "/tmp/models/$WEIGHTS.onnx" /out/monoresmatch.onnx
+    for suffix in onnx xml bin; do \
+      if [ -f "/tmp/models/$WEIGHTS.$suffix" ]; then mv "/tmp/models/$WEIGHTS.$suffix" /out/; fi; \
+    done
 
 # ---- Stage 2: the service.
 FROM python:3.11-slim
@@ -49,7 +55,8 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PIP_ROOT_USER_ACTION=ignore
 
-# The `serve` extra only (fastapi, uvicorn, onnxruntime-openvino, ... and the base numpy/Pillow/tqdm), from
+# The `serve` extra only (fastapi, uvicorn, onnxruntime with the OpenVINO plugin EP, ... and the base
+# numpy/Pillow/tqdm), from
 # requirements/serve.lock with every hash checked (scripts/lock.sh refreshes it): the same build gives the same
 # packages. This layer is reused while only the code changes.
 COPY requirements/serve.lock /tmp/src/requirements/serve.lock
@@ -63,15 +70,17 @@ RUN python -m pip install --no-deps --no-build-isolation /tmp/src \
     && rm -rf /tmp/src \
     && useradd --uid 10001 --user-group --no-create-home --shell /usr/sbin/nologin mrm
 
-# The model: whatever models/ holds at build time (export it there first), or a volume mounted on /models.
+# The model: whatever models/ holds at build time (export it there first; an int8 model's .xml and .bin with
+# it), or a volume mounted on /models; with WEIGHTS=NAME, /models/NAME.onnx from stage 1.
 COPY models/ /models/
 COPY --from=weights /out/ /models/
+ARG WEIGHTS=""
 
 USER 10001:10001
 WORKDIR /srv
 ENV MRM_HOST=0.0.0.0 \
     MRM_PORT=8000 \
-    MRM_MODEL_PATH=/models/monoresmatch.onnx
+    MRM_MODEL_PATH=/models/${WEIGHTS:-monoresmatch}.onnx
 EXPOSE 8000
 # Ready = model loaded and warmed up. python:3.11-slim has no curl: the probe is urllib, on MRM_PORT.
 HEALTHCHECK --interval=30s --timeout=5s --start-period=60s --retries=3 CMD ["python", "-m", "service.healthcheck"]

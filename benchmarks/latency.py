@@ -6,14 +6,15 @@ frame (KITTI 2015 000046_10, 1242x375, unless `--image`) through every configura
 - `cpu-fp32`: onnxruntime's CPU execution provider (the reference of every error figure);
 - `openvino-fp32` / `openvino-bf16`: the OpenVINO execution provider on its CPU device with the OpenVINO
   inference precision hint f32 / bf16 (AMX where the CPU has it), set through the EP's `load_config`;
-- `cpu-int8`, `openvino-int8`, `openvino-int8-bf16`: a static QDQ int8 model (`--model-int8`) on the CPU EP,
-  on OpenVINO with the non-quantized ops in f32, and on OpenVINO with them in bf16;
+- `openvino-int8`, `openvino-int8-f32`: the NNCF int8 model (`--model-int8`, `mrm-export --quantize int8`: an
+  OpenVINO IR in an EPContext node, which runs on OpenVINO only) with what NNCF left float in bf16 (the
+  service's hint on AMX) / in f32;
 - `cuda`, `tensorrt`: onnxruntime's CUDA EP, and its TensorRT EP with CUDA behind it (fp32 graph; the
   `serve-gpu` extra's onnxruntime-gpu): "skipped, not available" where this onnxruntime build lacks them;
 
 each with every thread count of `--threads` and with the flip-averaging model (`--model`) and the single-pass
 model (`--model-noflip`) when given. `http` starts a real `mrm-serve` on 127.0.0.1 (default settings: the
-service picks its provider) with the flip model and POSTs the frame file itself as multipart, asking for the
+service picks its provider) with the flip model (`http-int8`: the int8 flip model) and POSTs the frame file itself as multipart, asking for the
 service's default 16-bit PNG answer, each request followed by the same inference in this process: the `ovh ms`
 column is served p50 minus in-process p50 (HTTP, multipart, decode, encode, thread hops); its cold start is
 the time from process start to `/readyz` 200.
@@ -66,6 +67,7 @@ from service.contract import (
     ContractError,
     parse_metadata,
 )
+from service.openvino import available_providers
 
 PROG = "mrm-bench"
 DATA_DIR = Path(__file__).resolve().parents[1] / "tests" / "data"
@@ -76,16 +78,18 @@ ENGINE_CONFIGS: dict[str, tuple[str, str | None, bool]] = {
     "cpu-fp32": (CPU_EP, None, False),
     "openvino-fp32": (OPENVINO_EP, "f32", False),
     "openvino-bf16": (OPENVINO_EP, "bf16", False),
-    "cpu-int8": (CPU_EP, None, True),
-    "openvino-int8": (OPENVINO_EP, "f32", True),
-    "openvino-int8-bf16": (OPENVINO_EP, "bf16", True),
+    "openvino-int8": (OPENVINO_EP, "bf16", True),
+    "openvino-int8-f32": (OPENVINO_EP, "f32", True),
     "cuda": (CUDA_EP, None, False),
     "tensorrt": (TENSORRT_EP, None, False),
 }
 #: The providers that run nodes a configuration's provider cannot, in order (the CPU EP always last).
 FALLBACK_PROVIDERS: Mapping[str, tuple[str, ...]] = {TENSORRT_EP: (CUDA_EP,)}
 HTTP_CONFIG = "http"
-ALL_CONFIGS = (*ENGINE_CONFIGS, HTTP_CONFIG)
+#: name -> serves the int8 model
+HTTP_CONFIGS: Mapping[str, bool] = {HTTP_CONFIG: False, "http-int8": True}
+ALL_CONFIGS = (*ENGINE_CONFIGS, *HTTP_CONFIGS)
+INT8_CONFIGS = (*(n for n, c in ENGINE_CONFIGS.items() if c[2]), *(n for n, i in HTTP_CONFIGS.items() if i))
 
 
 @dataclass(frozen=True)
@@ -286,30 +290,34 @@ def measure_floor(net_size: tuple[int, int], threads: Sequence[int], gemm_size: 
 
 def provider_options(provider: str, precision_hint: str | None, threads: int) -> dict[str, str]:
     """The OpenVINO EP options of a configuration (empty for the CPU EP): exactly the service's
-    (`service.session.openvino_provider_options`: one stream, batch fixed to 1, the precision hint through
-    `load_config`, since the EP's own `precision` option offers only FP32/ACCURACY on CPU)."""
+    (`service.openvino.provider_options`: one stream, batch fixed to 1, threads and the precision hint
+    through `load_config`)."""
     if provider != OPENVINO_EP:
         return {}
-    from service.session import openvino_provider_options
+    from service.openvino import provider_options as service_options
 
-    return openvino_provider_options(threads, precision_hint or "f32")
+    return service_options(threads, precision_hint or "f32")
 
 
 def make_session(model: Path, provider: str, precision_hint: str | None, threads: int) -> Any:
-    """An onnxruntime session running the graph on `provider` (the CPU EP takes what OpenVINO cannot)."""
+    """An onnxruntime session running the graph on `provider` (the CPU EP takes what it cannot)."""
     import onnxruntime as ort
+
+    from service.openvino import add_openvino
 
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.log_severity_level = 3
-    providers: list[Any] = [provider, *FALLBACK_PROVIDERS.get(provider, ()), CPU_EP]
-    if provider == CPU_EP:
-        providers = [CPU_EP]
-    elif provider == OPENVINO_EP:
-        providers = [(OPENVINO_EP, provider_options(provider, precision_hint, threads)), CPU_EP]
-    session = ort.InferenceSession(str(model), options, providers=providers)
+    if provider == OPENVINO_EP:
+        add_openvino(options, provider_options(provider, precision_hint, threads))
+        session = ort.InferenceSession(str(model), options)
+    else:
+        providers = (
+            [CPU_EP] if provider == CPU_EP else [provider, *FALLBACK_PROVIDERS.get(provider, ()), CPU_EP]
+        )
+        session = ort.InferenceSession(str(model), options, providers=providers)
     if session.get_providers()[0] != provider:
         raise RuntimeError(f"{provider} did not start (onnxruntime runs {session.get_providers()})")
     return session
@@ -491,8 +499,8 @@ def media_type(data: bytes) -> str:
 
 
 def run_http(
+    name: str,
     model: Path,
-    flip: bool,
     upload: bytes,
     reference: np.ndarray | None,
     floor: Floor,
@@ -510,7 +518,7 @@ def run_http(
 
     from service.session import SessionConfig, load_session
 
-    base = Result(HTTP_CONFIG, "?", "service default", threads, flip, str(model))
+    base = Result(name, "?", "service default", threads, True, str(model))
     files = {"image": ("frame", upload, media_type(upload))}
     try:
         port = free_port()
@@ -546,7 +554,7 @@ def run_http(
         provider=str(info.get("provider", "?")),
         load_s=cold_start_s,
         timing=timing,
-        floor_s=floor.seconds(flip, threads),
+        floor_s=floor.seconds(True, threads),
         rel_err=rel,
         max_abs_err_px=max_abs,
         overhead_s=timing.median_s - local_timing.median_s,
@@ -564,15 +572,19 @@ def run_http(
 # -------------------------------------------------------------------------------------------- the models
 
 
-def export_random(folder: Path, net_size: str | None, calibration_dir: Path | None) -> dict[str, Path]:
-    """`mrm-export --random-init` into `folder`: flip and no-flip models, and int8 ones with a calibration
-    folder. Returns {"flip": ..., "noflip": ..., ["int8", "int8-noflip"]}."""
+def export_random(
+    folder: Path, net_size: str | None, calibration_dir: Path | None, int8: bool
+) -> dict[str, Path]:
+    """`mrm-export --random-init` into `folder`: flip and no-flip models, and `int8` ones (calibrated on
+    `calibration_dir`, else on mrm-export's own frames). Returns {"flip": ..., "noflip": ..., ["int8",
+    "int8-noflip"]}."""
     exe = console_script("mrm-export")
     if exe is None:
         raise CliError("mrm-export is not installed (pip install -e '.[export]')")
     jobs: dict[str, list[str]] = {"flip": [], "noflip": ["--no-flip"]}
-    if calibration_dir is not None:
-        quant = ["--quantize", "int8", "--calibration-dir", str(calibration_dir)]
+    if int8:
+        quant = ["--quantize", "int8"]
+        quant += ["--calibration-dir", str(calibration_dir)] if calibration_dir is not None else []
         jobs["int8"] = quant
         jobs["int8-noflip"] = ["--no-flip", *quant]
     models = {}
@@ -626,7 +638,6 @@ def skipped(name: str, threads: int, flip: bool, reason: str) -> Result:
 
 def run_bench(plan: Plan, command: str) -> Report:
     """Measure the floor, then every (config, threads, flip) of `plan` for which a model was given."""
-    import onnxruntime as ort
     from tqdm import tqdm
 
     variants = [(flip, key) for flip, key in ((True, "flip"), (False, "noflip")) if key in plan.models]
@@ -642,32 +653,23 @@ def run_bench(plan: Plan, command: str) -> Report:
     image = read_image(plan.image_path)
     upload = plan.image_path.read_bytes()
     max_threads = max(plan.threads)
-    available = ort.get_available_providers()
+    available = available_providers()
     floor = measure_floor(net_size, plan.threads, plan.gemm_size, plan.gemm_runs)
 
     jobs = [
         (flip, key, name, threads)
         for flip, key in variants
         for name in plan.configs
-        for threads in ((max_threads,) if name == HTTP_CONFIG else plan.threads)
-        if name != HTTP_CONFIG or flip
+        for threads in ((max_threads,) if name in HTTP_CONFIGS else plan.threads)
+        if name not in HTTP_CONFIGS or flip
     ]
     results: list[Result] = []
     references: dict[bool, np.ndarray] = {}
     for flip, key, name, threads in tqdm(jobs, desc=PROG, unit="config", file=sys.stderr, disable=None):
-        fp32 = plan.models[key]
         if flip not in references:
-            references[flip] = reference_disparity(fp32, image, max_threads)
-        if name == HTTP_CONFIG:
-            if console_script("mrm-serve") is None:
-                results.append(skipped(name, threads, flip, "mrm-serve is not installed"))
-                continue
-            http_ref = reference_disparity(fp32, decode_rgb(upload), max_threads)
-            results.append(
-                run_http(
-                    fp32, flip, upload, http_ref, floor, threads, plan.warmup, plan.runs, plan.ready_timeout_s
-                )
-            )
+            references[flip] = reference_disparity(plan.models[key], image, max_threads)
+        if name in HTTP_CONFIGS:
+            results.append(_http_job(plan, name, threads, upload, floor))
             continue
         provider, _, needs_int8 = ENGINE_CONFIGS[name]
         model = plan.models.get(("int8" if flip else "int8-noflip") if needs_int8 else key)
@@ -682,6 +684,19 @@ def run_bench(plan: Plan, command: str) -> Report:
             results.append(result)
     height, width = image.shape[:2]
     return Report(command, machine_info(), str(plan.image_path), (width, height), floor, tuple(results))
+
+
+def _http_job(plan: Plan, name: str, threads: int, upload: bytes, floor: Floor) -> Result:
+    """One HTTP configuration: the flip model (or the int8 one) served, errors against fp32 on the CPU EP."""
+    model = plan.models.get("int8" if HTTP_CONFIGS[name] else "flip")
+    if console_script("mrm-serve") is None:
+        return skipped(name, threads, True, "mrm-serve is not installed")
+    if model is None:
+        return skipped(name, threads, True, "no int8 model given")
+    reference = reference_disparity(plan.models["flip"], decode_rgb(upload), max(plan.threads))
+    return run_http(
+        name, model, upload, reference, floor, threads, plan.warmup, plan.runs, plan.ready_timeout_s
+    )
 
 
 def machine_info() -> dict[str, Any]:
@@ -700,7 +715,7 @@ def machine_info() -> dict[str, Any]:
         "cpu": cpu,
         "cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
         "onnxruntime": ort.__version__,
-        "providers": ort.get_available_providers(),
+        "providers": available_providers(),
         "python": platform.python_version(),
         "load_avg_1m_at_end": os.getloadavg()[0],
     }
@@ -736,7 +751,9 @@ def format_table(report: Report) -> str:
     lines += ["", header, "-" * len(header)]
     for r in report.results:
         timing = r.timing
-        note = r.error or ("" if r.config != HTTP_CONFIG else f"provider {r.provider}; load s = cold start")
+        note = r.error or (
+            "" if r.config not in HTTP_CONFIGS else f"provider {r.provider}; load s = cold start"
+        )
         lines.append(
             f"{r.config:<19}{r.threads:>4}{'on' if r.flip else 'off':>5}{_fmt(r.load_s, '8.2f')}"
             f"{_fmt(None if timing is None else timing.first_s, '9.3f')}{_fmt(r.median_s, '8.3f')}{_fmt(r.p95_s, '8.3f')}"
@@ -789,8 +806,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--model", type=Path, help="flip-averaging ONNX model (mrm-export default)")
     parser.add_argument("--model-noflip", type=Path, help="single-pass ONNX model (mrm-export --no-flip)")
-    parser.add_argument("--model-int8", type=Path, help="int8 QDQ flip model (mrm-export --quantize int8)")
-    parser.add_argument("--model-int8-noflip", type=Path, help="int8 QDQ single-pass model")
+    parser.add_argument("--model-int8", type=Path, help="int8 flip model (mrm-export --quantize int8)")
+    parser.add_argument("--model-int8-noflip", type=Path, help="int8 single-pass model")
     parser.add_argument(
         "--export-random",
         action="store_true",
@@ -798,7 +815,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--net-size", help="HxW for --export-random (mrm-export's default otherwise)")
     parser.add_argument(
-        "--calibration-dir", type=Path, help="with --export-random: also export int8 models calibrated on it"
+        "--calibration-dir",
+        type=Path,
+        help="with --export-random: calibrate its int8 models on these images (default: mrm-export's frames)",
     )
     parser.add_argument(
         "--configs",
@@ -838,7 +857,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         with tempfile.TemporaryDirectory(prefix="mrm-bench-") as tmp:
             models: dict[str, Path] = {}
             if args.export_random:
-                models.update(export_random(Path(tmp), args.net_size, args.calibration_dir))
+                int8 = any(n in args.configs and n != HTTP_CONFIG for n in INT8_CONFIGS)
+                models.update(export_random(Path(tmp), args.net_size, args.calibration_dir, int8))
             for key, path in (
                 ("flip", args.model),
                 ("noflip", args.model_noflip),

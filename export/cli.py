@@ -2,7 +2,8 @@
 
     mrm-export --checkpoint CKPT --output model.onnx [--net-size 384x1280] [--no-flip] [--opset 17]
     mrm-export --random-init [--seed 0] --output model.onnx ...      (untrained: smoke tests and demos)
-    ... --quantize int8 --calibration-dir DIR                         (int8 QDQ model at --output)
+    ... --quantize int8 [--calibration-dir DIR] [--max-int8-error 0.01]
+                                  (int8 NNCF model at --output, its OpenVINO IR beside it: .xml + .bin)
 
 Every export is verified (onnx.checker; the service's contract; onnxruntime vs PyTorch on real images); on a
 mismatch the figures are printed, nothing is written and the exit status is 1. Bad arguments exit 2, other
@@ -73,10 +74,23 @@ def build_parser() -> OneLineArgumentParser:
         "at 1242x375 and resized to 640x480 and 1920x1080)",
     )
     parser.add_argument(
-        "--quantize", choices=["int8"], help="write a static int8 (QDQ) model instead of fp32"
+        "--quantize",
+        choices=["int8"],
+        help="write an int8 model (NNCF; runs on the OpenVINO EP only) instead of fp32",
     )
     parser.add_argument(
-        "--calibration-dir", type=Path, metavar="DIR", help="real images to calibrate int8 on"
+        "--calibration-dir",
+        type=Path,
+        metavar="DIR",
+        help="real images to calibrate int8 on (default: the three KITTI frames shipped with the package)",
+    )
+    parser.add_argument(
+        "--max-int8-error",
+        type=float,
+        default=None,
+        metavar="FRACTION",
+        help="largest mean relative error of int8 against fp32 on the verification images that is written "
+        "(default 0.01)",
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return parser
@@ -94,7 +108,6 @@ def _run(args: argparse.Namespace) -> int:
     output: Path = args.output
     try:
         verify_images = images_in(args.verify_images) if args.verify_images is not None else None
-        calibration = images_in(args.calibration_dir) if args.quantize else []
         with tempfile.TemporaryDirectory(prefix=".mrm-export-", dir=_parent(output)) as work:
             fp32_path = Path(work) / "fp32.onnx" if args.quantize else output
             report = export_model(
@@ -108,10 +121,7 @@ def _run(args: argparse.Namespace) -> int:
             )
             sys.stdout.write(format_cases(report.cases) + "\n")
             if args.quantize:
-                from export.quantize import format_report, quantize_model
-
-                quantization = quantize_model(fp32_path, output, calibration)
-                sys.stdout.write(format_report(quantization) + "\n")
+                _quantize(args, fp32_path, verify_images)
     except VerificationError as exc:
         sys.stdout.write(format_cases(exc.cases) + "\n")
         raise CliError(str(exc)) from exc
@@ -125,6 +135,18 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _quantize(args: argparse.Namespace, fp32_path: Path, verify_images: list[Path] | None) -> None:
+    """int8 of the verified fp32 export at `fp32_path` into --output, its report to stdout."""
+    from export.onnx_export import images_in, packaged_verify_frame
+    from export.quantize import MAX_REL_ERROR, format_report, packaged_calibration_images, quantize_model
+
+    calibration = images_in(args.calibration_dir) if args.calibration_dir else packaged_calibration_images()
+    limit = MAX_REL_ERROR if args.max_int8_error is None else args.max_int8_error
+    evaluation = verify_images or [packaged_verify_frame()]
+    report = quantize_model(fp32_path, args.output, calibration, evaluation, max_rel_error=limit)
+    sys.stdout.write(format_report(report) + "\n")
+
+
 def _parent(output: Path) -> Path:
     parent = output.resolve().parent
     parent.mkdir(parents=True, exist_ok=True)
@@ -136,8 +158,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.seed is not None and not args.random_init:
         parser.error("--seed only applies to --random-init")
-    if bool(args.quantize) != (args.calibration_dir is not None):
-        parser.error("--quantize int8 and --calibration-dir DIR go together")
+    if not args.quantize and (args.calibration_dir is not None or args.max_int8_error is not None):
+        parser.error("--calibration-dir and --max-int8-error only apply to --quantize int8")
+    if args.max_int8_error is not None and not args.max_int8_error >= 0:
+        parser.error(f"--max-int8-error must be a fraction >= 0 (got {args.max_int8_error})")
     from export.onnx_export import MAX_OPSET, MIN_OPSET
 
     if not MIN_OPSET <= args.opset <= MAX_OPSET:

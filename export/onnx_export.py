@@ -309,15 +309,19 @@ def _tidy_graph(model: Any) -> None:
         graph.node.remove(node)
 
 
-def check_contract(path: Path) -> ModelInfo:
+def check_contract(path: Path, provider: str = CPU_EP) -> ModelInfo:
     """The service's own load checks on the model at `path` (`service.contract.check_io` on its inputs and
-    outputs as onnxruntime sees them, `parse_metadata` on its metadata); `ExportError` (one line) if it fails."""
+    outputs as onnxruntime sees them on `provider`, `parse_metadata` on its metadata); `ExportError` (one
+    line) if it fails. An int8 model loads on the OpenVINO EP only."""
     import onnxruntime as ort
 
-    options = ort.SessionOptions()
-    options.log_severity_level = 3
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
-    session = ort.InferenceSession(str(path), options, providers=[CPU_EP])
+    if provider == CPU_EP:
+        options = ort.SessionOptions()
+        options.log_severity_level = 3
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+        session = ort.InferenceSession(str(path), options, providers=[CPU_EP])
+    else:
+        session = make_session(path, provider)
     try:
         contract.check_io(
             contract.tensor_specs(session.get_inputs()), contract.tensor_specs(session.get_outputs())
@@ -337,14 +341,17 @@ def read_rgb(path: Path) -> np.ndarray:
     return np.ascontiguousarray(bgr[:, :, ::-1])
 
 
+def packaged_verify_frame() -> Path:
+    """The shipped KITTI frame (`VERIFY_FRAME`) as a file inside the installed package."""
+    return Path(str(importlib.resources.files("export").joinpath("verify_data").joinpath(VERIFY_FRAME)))
+
+
 def default_verification_images() -> list[tuple[str, np.ndarray]]:
     """The shipped KITTI frame (`VERIFY_FRAME`) at the three verification sizes (W x H): 1242x375 as recorded,
     640x480 (INTER_AREA) and 1920x1080 (INTER_LINEAR) resized from it."""
     import cv2
 
-    resource = importlib.resources.files("export").joinpath("verify_data").joinpath(VERIFY_FRAME)
-    with importlib.resources.as_file(resource) as path:
-        frame = read_rgb(path)
+    frame = read_rgb(packaged_verify_frame())
     return [
         ("kitti 1242x375", frame),
         ("kitti 640x480", cv2.resize(frame, (640, 480), interpolation=cv2.INTER_AREA)),
@@ -363,22 +370,24 @@ def images_in(folder: Path) -> list[Path]:
 
 
 def _providers_to_verify() -> list[str]:
+    from service.openvino import available_providers
+
+    return [CPU_EP] + ([OPENVINO_EP] if OPENVINO_EP in available_providers() else [])
+
+
+def make_session(path: Path, provider: str, precision: str = "f32") -> Any:
+    """An onnxruntime session on exactly `provider`; OpenVINO on its CPU device as the service runs it
+    (`service.openvino.provider_options`, precision hint `precision`, all cores); fails if it does not load."""
     import onnxruntime as ort
 
-    available = ort.get_available_providers()
-    return [CPU_EP] + ([OPENVINO_EP] if OPENVINO_EP in available else [])
-
-
-def make_session(path: Path, provider: str) -> Any:
-    """An onnxruntime session on exactly `provider` (OpenVINO on its CPU device); fails if it does not load."""
-    import onnxruntime as ort
+    from service.openvino import add_openvino, provider_options
+    from service.session import available_cores
 
     options = ort.SessionOptions()
     options.log_severity_level = 3
     if provider == OPENVINO_EP:
-        session = ort.InferenceSession(
-            str(path), options, providers=[OPENVINO_EP], provider_options=[{"device_type": "CPU"}]
-        )
+        add_openvino(options, provider_options(available_cores(), precision))
+        session = ort.InferenceSession(str(path), options)
     else:
         session = ort.InferenceSession(str(path), options, providers=[provider])
     if session.get_providers()[0] != provider:

@@ -363,10 +363,14 @@ def locate_checkpoint(folder: Path, label: str) -> Path:
 
 
 def is_up_to_date(
-    onnx_path: Path, checkpoint: Path, sha256: str, net_size: tuple[int, int], flip: bool
+    onnx_path: Path, checkpoint: Path, sha256: str, net_size: tuple[int, int], flip: bool, int8: bool = False
 ) -> bool:
-    """True when both files exist and the ONNX came from the archive `sha256` at this net size and flip."""
-    if not (onnx_path.is_file() and checkpoint.is_file()):
+    """True when both files exist (and, for `int8`, the IR beside the ONNX) and the ONNX came from the archive
+    `sha256` at this net size, flip and precision."""
+    from export.quantize import ir_paths
+
+    needed = [onnx_path, checkpoint, *(ir_paths(onnx_path) if int8 else ())]
+    if not all(path.is_file() for path in needed):
         return False
     import onnx
 
@@ -380,7 +384,18 @@ def is_up_to_date(
         "mrm.net_width": str(net_size[1]),
         "mrm.flip": "true" if flip else "false",
     }
-    return all(props.get(key) == value for key, value in wanted.items())
+    quantized = "mrm.quantization" in props
+    return quantized == int8 and all(props.get(key) == value for key, value in wanted.items())
+
+
+def _quantize(fp32_path: Path, output: Path, verify_images: Sequence[Path] | None) -> None:
+    """`export.quantize.quantize_model` with mrm-export's defaults (packaged calibration frames, evaluation on
+    the verification images)."""
+    from export.onnx_export import packaged_verify_frame
+    from export.quantize import packaged_calibration_images, quantize_model
+
+    evaluation = list(verify_images) if verify_images else [packaged_verify_frame()]
+    quantize_model(fp32_path, output, packaged_calibration_images(), evaluation)
 
 
 def fetch_model(
@@ -392,8 +407,10 @@ def fetch_model(
     flip: bool = True,
     verify_images: Sequence[Path] | None = None,
     force: bool = False,
+    int8: bool = False,
 ) -> FetchResult:
-    """Obtain, unpack, import and export `model` to `output_dir/NAME.onnx` and `output_dir/NAME.pt`.
+    """Obtain, unpack, import and export `model` to `output_dir/NAME.onnx` and `output_dir/NAME.pt`; with
+    `int8`, NAME.onnx is the int8 model of `export.quantize` (its IR NAME.xml + NAME.bin beside it).
 
     Skips the import and export when both files are up to date (`is_up_to_date`) unless `force`. Raises
     `WeightsError`, `model.checkpoint.CheckpointError` (not a monoResMatch checkpoint: the importer's list of
@@ -405,7 +422,7 @@ def fetch_model(
     cache = cache_root()
     artefact = obtain(model, source, cache)
     onnx_path, pt_path = output_dir / f"{model.name}.onnx", output_dir / f"{model.name}.pt"
-    if not force and is_up_to_date(onnx_path, pt_path, artefact.sha256, net_size, flip):
+    if not force and is_up_to_date(onnx_path, pt_path, artefact.sha256, net_size, flip, int8):
         return FetchResult(onnx_path, pt_path, artefact.sha256, artefact.origin)
     (cache / "work").mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix=f"{model.name}-", dir=cache / "work") as work:
@@ -423,12 +440,15 @@ def fetch_model(
                     "source_sha256": artefact.sha256,
                 },
             )
+            fp32_path = Path(work) / "fp32.onnx" if int8 else onnx_path
             report = export_model(
-                onnx_path,
+                fp32_path,
                 checkpoint=pt_tmp,
                 net_size=net_size,
                 flip=flip,
                 verify_images=verify_images,
                 extra_metadata={"mrm.source_sha256": artefact.sha256},
             )
+            if int8:
+                _quantize(fp32_path, onnx_path, verify_images)
     return FetchResult(onnx_path, pt_path, artefact.sha256, artefact.origin, report=report)

@@ -2,6 +2,7 @@
 
     mrm-weights list [--json]
     mrm-weights fetch NAME [--output-dir models/] [--source URL|FILE] [--no-flip] [--net-size HxW]
+                           [--quantize int8]
                            [--verify-images DIR] [--force]
 
 `fetch` writes `OUTPUT_DIR/NAME.onnx` (serve it with `mrm-serve --model ...`) and `OUTPUT_DIR/NAME.pt` (for
@@ -64,6 +65,11 @@ def build_parser() -> OneLineArgumentParser:
         metavar="DIR",
         help="verify the export on the images in DIR (see mrm-export)",
     )
+    fetch.add_argument(
+        "--quantize",
+        choices=["int8"],
+        help="export the int8 model (NNCF; NAME.xml + NAME.bin beside NAME.onnx; OpenVINO EP only)",
+    )
     fetch.add_argument("--force", action="store_true", help="import and export again even when up to date")
     for sub in (listing, fetch):
         sub.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -96,6 +102,7 @@ def _fetch(args: argparse.Namespace) -> int:
             flip=not args.no_flip,
             verify_images=verify_images,
             force=args.force,
+            int8=args.quantize == "int8",
         )
     except VerificationError as exc:
         sys.stdout.write(format_cases(exc.cases) + "\n")

@@ -1,23 +1,31 @@
-"""A 16-bit greyscale PNG writer: numpy for the row filter, zlib for the deflate stream.
+"""A 16-bit greyscale PNG writer: numpy for the row filter, ISA-L (`isal`) for the deflate stream.
 
 Why not Pillow's PNG encoder: it picks a filter per row by trying them all, which costs more than the
 compression itself at zlib level 1. Depth and disparity maps are smooth along rows, so the one fixed filter
 "Sub" (each sample minus its left neighbour) suits every row; the file decodes to the same values with any
-PNG decoder (PNG is lossless whatever the filter and zlib level).
+PNG decoder (PNG is lossless whatever the filter, compressor and level). Why ISA-L: its level 1 writes a zlib
+stream of about zlib level 1's size in a quarter of the time; where the `isal` wheel is not installed, zlib.
 """
 
 from __future__ import annotations
 
 import struct
+import types
 import zlib
 
 import numpy as np
 
+deflate: types.ModuleType
+try:
+    from isal import isal_zlib as deflate
+except ImportError:  # no isal wheel for this platform: the standard library's zlib, same format, slower
+    deflate = zlib
+
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _FILTER_SUB = 1
 _BYTES_PER_SAMPLE = 2  # 16-bit grey: the Sub filter subtracts the byte 2 to the left
-#: zlib level of the pixel data: 1 is the fastest; higher levels shrink a map a little for several times
-#: the time
+#: deflate level of the pixel data: 1 is the fastest (ISA-L: 0..3; zlib: 0..9); higher levels shrink a map a
+#: little for several times the time
 ZLIB_LEVEL = 1
 
 
@@ -45,7 +53,7 @@ def png16_bytes(values: np.ndarray, level: int = ZLIB_LEVEL) -> bytes:
         (
             PNG_SIGNATURE,
             _chunk(b"IHDR", header),
-            _chunk(b"IDAT", zlib.compress(rows.data, level)),
+            _chunk(b"IDAT", deflate.compress(rows.data, level)),
             _chunk(b"IEND", b""),
         )
     )

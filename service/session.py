@@ -2,14 +2,13 @@
 
 The model must follow `service.contract` (checked on load: `check_io`, `parse_metadata` into `ModelInfo`).
 
-The OpenVINO EP compiles the graph with N fixed to 1 (`reshape_input`; H and W stay dynamic): with a dynamic
-batch OpenVINO picks shape-agnostic kernels, which are markedly slower. The service infers one image per call
-anyway; `predict_batch` runs a batch image by image there.
+OpenVINO runs as mainline onnxruntime's plugin EP (`service.openvino`), which compiles the graph with N fixed to 1;
+`predict_batch` runs a batch image by image there. An int8 model (an OpenVINO IR in an EPContext node,
+`mrm.quantization`) runs only on OpenVINO: on the CPU EP it fails to load, with the reason.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import time
@@ -24,6 +23,7 @@ from service.contract import (
     CPU_EP,
     CUDA_EP,
     INPUT_NAME,
+    META_QUANTIZATION,
     OPENVINO_EP,
     OUTPUT_NAME,
     TENSORRT_EP,
@@ -36,6 +36,7 @@ from service.contract import (
     tensor_specs,
 )
 from service.errors import ModelLoadError
+from service.openvino import add_openvino, available_providers, provider_options
 from service.settings import Precision, Provider
 
 log = logging.getLogger(__name__)
@@ -45,8 +46,6 @@ _PROVIDER_NAMES = {"cpu": CPU_EP, "openvino": OPENVINO_EP, "cuda": CUDA_EP, "ten
 #: the CPU EP. A GPU setting that cannot run falls back to the CPU EP with a warning instead of failing:
 #: the same image then serves on machines with and without a GPU.
 GPU_CHAINS: Mapping[str, tuple[str, ...]] = {"cuda": (CUDA_EP,), "tensorrt": (TENSORRT_EP, CUDA_EP)}
-#: Largest image side the OpenVINO EP compiles for (JPEG's limit; the service's max_pixels caps the area).
-MAX_SIDE = 65535
 #: CPU flags (/proc/cpuinfo) with which OpenVINO runs bf16 natively.
 BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
 
@@ -60,7 +59,7 @@ class SessionConfig:
     the CPU provider with one warning (`GPU_CHAINS`). `threads`: intra-op threads of
     either provider, 0 = the cores available. `precision`: OpenVINO's INFERENCE_PRECISION_HINT (auto = bf16
     where the CPU runs it natively, `resolve_precision`). `openvino_options`: OpenVINO EP provider options,
-    overriding the service's (`openvino_provider_options`). `session_config`: onnxruntime session config
+    overriding the service's (`service.openvino.provider_options`). `session_config`: onnxruntime session config
     entries (`SessionOptions.add_session_config_entry`, e.g. `session.intra_op.allow_spinning`).
     """
 
@@ -104,27 +103,6 @@ def resolve_precision(precision: Precision, flags: frozenset[str] | None = None)
     return "bf16" if any(flag in flags for flag in BF16_CPU_FLAGS) else "f32"
 
 
-def openvino_provider_options(
-    threads: int, precision: str, overrides: Mapping[str, str] | None = None, streams: int = 1
-) -> dict[str, str]:
-    """The OpenVINO EP options the service (and `mrm-bench`) use: CPU device, `threads` threads in one stream
-    (latency, not throughput; `streams` > 1 shares them among that many parallel streams, also as NUM_STREAMS
-    in `load_config`, where plugin builds of the EP read it), the precision hint through `load_config`, batch
-    fixed to 1 (module docstring); `overrides` last."""
-    cpu_config = {"INFERENCE_PRECISION_HINT": precision}
-    if streams > 1:
-        cpu_config["NUM_STREAMS"] = str(streams)
-    options = {
-        "device_type": "CPU",
-        "num_of_threads": str(threads),
-        "num_streams": str(streams),
-        "load_config": json.dumps({"CPU": cpu_config}),
-        "reshape_input": f"{INPUT_NAME}[1,1..{MAX_SIDE},1..{MAX_SIDE},3]",
-    }
-    options.update(overrides or {})
-    return options
-
-
 def check_model(session: ort.InferenceSession) -> ModelInfo:
     """The contract's I/O check and metadata of an open session; ModelLoadError (one line) if it is broken."""
     try:
@@ -147,8 +125,11 @@ class DepthSession:
         self.providers: tuple[str, ...] = tuple(session.get_providers())
         #: whether the graph has the optional `uncertainty` output (exports with flip)
         self.has_uncertainty = has_uncertainty(tensor_specs(session.get_outputs()))
-        #: the arithmetic of the convolutions: the OpenVINO hint, or "f32" on the plain CPU provider
+        #: the arithmetic: the OpenVINO hint, or "f32" on the plain CPU provider; "int8+<hint>" for an int8
+        #: model (what NNCF quantized in int8, the rest at the hint)
         self.precision = precision if self.provider == OPENVINO_EP else "f32"
+        if META_QUANTIZATION in info.metadata:  # int8 convolutions, the rest at the hint
+            self.precision = f"int8+{self.precision}"
         # Shrink the CPU arena back at the end of every run: without it the arena keeps the peak of the
         # largest image ever served (1.5 GB after warm-up at 384x1280); with it the extra regions are freed.
         self._run_options = ort.RunOptions()
@@ -211,7 +192,7 @@ class DepthSession:
 
 def _candidates(provider: Provider) -> list[str]:
     """Execution providers to try, in order, for a `provider` setting."""
-    available = ort.get_available_providers()
+    available = available_providers()
     if provider == "auto":
         return [CPU_EP] if OPENVINO_EP not in available else [OPENVINO_EP, CPU_EP]
     name = _PROVIDER_NAMES[provider]
@@ -244,8 +225,13 @@ def _create(
     options.enable_mem_pattern = False
     for key, value in config.session_config.items():
         options.add_session_config_entry(key, value)
-    providers = _provider_chain(provider, threads, precision, config)
-    session = ort.InferenceSession(str(path), sess_options=options, providers=providers)
+    if provider == OPENVINO_EP:
+        add_openvino(options, _openvino_options(threads, precision, config))
+        session = ort.InferenceSession(str(path), sess_options=options)
+    else:
+        session = ort.InferenceSession(
+            str(path), sess_options=options, providers=_provider_chain(provider, config)
+        )
     started = session.get_providers()[0]
     # onnxruntime only logs a warning when a provider fails to start (bad options, missing libraries).
     if started != provider and not (provider == TENSORRT_EP and started == CUDA_EP):
@@ -255,16 +241,13 @@ def _create(
     return session
 
 
-def _provider_chain(
-    provider: str, threads: int, precision: str, config: SessionConfig
-) -> Sequence[str | tuple[str, dict[str, str]]]:
-    """What `ort.InferenceSession(providers=...)` gets to run on `provider`, the CPU EP last."""
-    if provider == OPENVINO_EP:
-        overrides = dict(config.openvino_options)
-        if config.cache_dir is not None:
-            overrides.setdefault("cache_dir", str(config.cache_dir))
-        options = openvino_provider_options(threads, precision, overrides, config.streams)
-        return [(OPENVINO_EP, options), CPU_EP]
+def _openvino_options(threads: int, precision: str, config: SessionConfig) -> dict[str, str]:
+    """The OpenVINO plugin's options for `config` (`service.openvino.provider_options`)."""
+    return provider_options(threads, precision, config.openvino_options, config.streams, config.cache_dir)
+
+
+def _provider_chain(provider: str, config: SessionConfig) -> Sequence[str | tuple[str, dict[str, str]]]:
+    """What `ort.InferenceSession(providers=...)` gets to run on `provider` (not OpenVINO), the CPU EP last."""
     if provider == TENSORRT_EP:
         trt: dict[str, str] = {}
         if config.cache_dir is not None:
@@ -318,7 +301,7 @@ def load_session(path: Path, config: SessionConfig, warmup_runs: int = 0) -> Dep
         except ModelLoadError:
             raise
         except Exception as exc:  # onnxruntime raises its own exception types (Fail, InvalidProtobuf, ...)
-            failures.append(f"{provider}: {exc}")
+            failures.append(f"{provider}: {one_line(exc)}")
             short_failures.append(f"{provider}: {type(exc).__name__}")
             log.warning(
                 "could not load %s with %s, trying the next provider: %s", path, provider, one_line(exc)

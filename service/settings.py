@@ -1,7 +1,7 @@
 """Service settings, read from the environment (prefix `MRM_`) and overridable by `mrm-serve` flags.
 
 Every field is an environment variable: `model_path` is `MRM_MODEL_PATH`, `max_pixels` `MRM_MAX_PIXELS`...
-Dict fields take JSON (`MRM_OPENVINO_OPTIONS='{"precision": "ACCURACY"}'`).
+Dict fields take JSON (`MRM_OPENVINO_OPTIONS='{"reshape_input": "image[1,375,1242,3]"}'`).
 """
 
 from __future__ import annotations
@@ -47,7 +47,10 @@ class Settings(BaseSettings):
     ] = "auto"
     openvino_options: Annotated[
         dict[str, str],
-        Field(description="extra OpenVINO EP options (precision, num_streams, cache_dir, load_config, ...)"),
+        Field(
+            description="OpenVINO plugin EP options overriding the service's (load_config: a JSON string of "
+            "OpenVINO CPU properties; reshape_input)"
+        ),
     ] = {}
     cache_dir: Annotated[
         Path | None,

@@ -48,7 +48,7 @@ def report(models: dict[str, Path]) -> dict:
                 "--model-noflip",
                 str(models["noflip"]),
                 "--configs",
-                "cpu-fp32,openvino-bf16,cpu-int8",
+                "cpu-fp32,openvino-bf16,openvino-int8",
                 "--json",
                 *FAST,
             ]
@@ -60,11 +60,14 @@ def report(models: dict[str, Path]) -> dict:
 def test_json_has_every_configuration_threads_and_flip(report: dict) -> None:
     rows = {(r["config"], r["threads"], r["flip"]): r for r in report["results"]}
     expected = {
-        (c, t, f) for c in ("cpu-fp32", "openvino-bf16", "cpu-int8") for t in (1, 2) for f in (True, False)
+        (c, t, f)
+        for c in ("cpu-fp32", "openvino-bf16", "openvino-int8")
+        for t in (1, 2)
+        for f in (True, False)
     }
     assert set(rows) == expected
     for (config, _, _), row in rows.items():
-        if config == "cpu-int8":
+        if config == "openvino-int8":
             assert row["status"] == "skipped" and row["error"] == "no int8 model given"
             assert row["median_s"] is None and row["ratio_to_floor"] is None
         elif config.startswith("openvino") and row["status"] == "skipped":
@@ -138,8 +141,8 @@ def test_http_path_runs_a_real_server(models: dict[str, Path]) -> None:
         "mrm-serve is not installed (pip install -e '.[serve]')"
     )
     result = bench.run_http(
+        "http",
         models["flip"],
-        True,
         KITTI_LEFT.read_bytes(),
         None,
         bench.Floor(1.0, NET_SIZE, 128, {2: 1.0}, {2: (1.0,)}),
@@ -149,6 +152,7 @@ def test_http_path_runs_a_real_server(models: dict[str, Path]) -> None:
         120.0,
     )
     assert result.status == "ok", result.error
+    assert (result.config, result.flip) == ("http", True)
     assert result.provider in ("CPUExecutionProvider", "OpenVINOExecutionProvider")
     assert result.load_s is not None and result.load_s > 0  # the cold start
     assert result.timing is not None and len(result.timing.samples_s) == 2

@@ -186,8 +186,10 @@ def test_odd_sizes_and_batches_keep_their_shapes(session) -> None:
 
 
 def test_openvino_agrees_with_the_cpu_provider(trained_export, session) -> None:
-    # the export extra installs onnxruntime-openvino on linux x86_64: it must be there
-    assert "OpenVINOExecutionProvider" in ort.get_available_providers()
+    # the export extra installs the OpenVINO plugin EP on linux x86_64: it must be there
+    from service.openvino import available_providers
+
+    assert "OpenVINOExecutionProvider" in available_providers()
     openvino = onnx_export.make_session(trained_export[0].output, "OpenVINOExecutionProvider")
     image = cv2.resize(read_rgb(KITTI_LEFT), (333, 97))[None]
     reference = run(session, image)
@@ -276,7 +278,8 @@ def test_not_a_checkpoint_fails_in_one_line(tmp_path: Path, capsys) -> None:
         ["--random-init", "--output", "m.onnx", "--net-size", "100x128"],
         ["--random-init", "--output", "m.onnx", "--opset", "16"],
         ["--checkpoint", "x.pt", "--seed", "1", "--output", "m.onnx"],
-        ["--random-init", "--output", "m.onnx", "--quantize", "int8"],
+        ["--random-init", "--output", "m.onnx", "--calibration-dir", "."],
+        ["--random-init", "--output", "m.onnx", "--quantize", "int8", "--max-int8-error", "-1"],
     ],
 )
 def test_bad_arguments_exit_2_in_one_line(argv: list[str], capsys) -> None:

@@ -1,5 +1,7 @@
-"""`mrm-export --quantize int8` at a small network size: what is quantized, metadata, and the accuracy of the
-int8 graph against the fp32 PyTorch module on held-out real images."""
+"""`mrm-export --quantize int8` at a small network size: the files it writes (an EPContext wrapper and its
+OpenVINO IR), their metadata, that the service serves them on OpenVINO and refuses them on the CPU EP, the
+accuracy on held-out real images against the fp32 PyTorch module, and the refusals that write nothing.
+tests/export/test_reduced_precision.py measures int8 at the served network size."""
 
 from __future__ import annotations
 
@@ -11,108 +13,143 @@ from pathlib import Path
 import cv2
 import numpy as np
 import onnx
-import onnxruntime as ort
+import openvino as ov
 import pytest
 import torch
 
 from export.cli import main
 from export.onnx_export import read_rgb
-from export.quantize import FLOAT_MODULES, relative_errors
+from export.quantize import QUANTIZATION_TAG, ir_paths, packaged_calibration_images, relative_errors
 from export.wrapper import DisparityGraph
 from model.checkpoint import load_checkpoint
-from tests.conftest import DATA, KITTI_LEFT, KITTI_RIGHT
+from service.contract import CPU_EP, OPENVINO_EP
+from service.errors import ModelLoadError
+from service.session import SessionConfig, load_session, resolve_precision
+from tests.conftest import DATA
 from tests.export.test_onnx_export import write_he_checkpoint
 
 NET_SIZE = (64, 128)
-OBJECT_FRAMES = DATA / "kitti_object_lidar_sample" / "training" / "image_2"
+#: Held out: none of these is a calibration frame (the packaged KITTI object frames).
+HELD_OUT = (
+    DATA / "middlebury2003_cones_Q" / "left.png",
+    DATA / "sceneflow_flyingthings3d_sample" / "RGB_cleanpass" / "left" / "A-0032-0006.png",
+)
+KITTI_2015_LEFT = DATA / "kitti2015_stereo_sample" / "training" / "image_2" / "000046_10.png"
+ARGS = ["--net-size", "64x128"]
+
+
+def _export(argv: list[str]) -> tuple[int, str]:
+    stdout = io.StringIO()
+    with contextlib.redirect_stdout(stdout):
+        code = main(argv)
+    return code, stdout.getvalue()
 
 
 @pytest.fixture(scope="module")
 def quantized(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, str]:
     folder = tmp_path_factory.mktemp("quantize")
-    calibration = folder / "calibration"
-    calibration.mkdir()
-    for index, source in enumerate([KITTI_LEFT, KITTI_RIGHT, OBJECT_FRAMES / "000002.png"]):
-        shutil.copy(source, calibration / f"{index}.png")
+    held_out = folder / "held_out"
+    held_out.mkdir()
+    for index, source in enumerate(HELD_OUT):
+        shutil.copy(source, held_out / f"{index}.png")
     checkpoint = write_he_checkpoint(folder / "he.pt", trained=True)
     output = folder / "int8.onnx"
-    argv = ["--checkpoint", str(checkpoint), "--output", str(output), "--net-size", "64x128"]
-    argv += ["--verify-images", str(calibration), "--quantize", "int8", "--calibration-dir", str(calibration)]
-    stdout = io.StringIO()
-    with contextlib.redirect_stdout(stdout):
-        assert main(argv) == 0
-    return output, checkpoint, stdout.getvalue()
+    argv = ["--checkpoint", str(checkpoint), "--output", str(output), *ARGS]
+    code, printed = _export([*argv, "--verify-images", str(held_out), "--quantize", "int8"])
+    assert code == 0
+    return output, checkpoint, printed
 
 
-def test_int8_model_quantizes_convs_and_keeps_heads_and_post_processing_float(quantized) -> None:
+def test_packaged_calibration_frames_are_the_kitti_object_frames() -> None:
+    frames = packaged_calibration_images()
+    assert [p.name for p in frames] == [f"kitti_object_00000{i}.png" for i in range(3)]
+    source = DATA / "kitti_object_lidar_sample" / "training" / "image_2"
+    for index, frame in enumerate(frames):
+        assert frame.read_bytes() == (source / f"00000{index}.png").read_bytes()
+
+
+def test_int8_export_is_an_epcontext_wrapper_of_an_nncf_ir(quantized) -> None:
     output, _, printed = quantized
-    model = onnx.load(str(output), load_external_data=False)
-    nodes = list(model.graph.node)
-    dequantized = {o for n in nodes if n.op_type == "DequantizeLinear" for o in n.output}
-    quantize_inputs = {n.input[0] for n in nodes if n.op_type == "QuantizeLinear"}
-    convs = [n for n in nodes if n.op_type == "Conv"]
-    int8_convs = [n for n in convs if n.input[0] in dequantized]
-    assert len(int8_convs) >= 20
-    heads = [n for n in convs if n.name.startswith(FLOAT_MODULES)]
-    # disp0..6, c_conv1a/b: one Conv each; r_res0..2 convolve cat[features, disparity] as two per-part Convs
-    assert {prefix for prefix in FLOAT_MODULES if any(n.name.startswith(prefix) for n in heads)} == set(
-        FLOAT_MODULES
-    )
-    assert len(heads) == 9 + 3 * 2
-    initializers = {t.name for t in model.graph.initializer}
-    for node in heads:  # float weights and bias, float arithmetic, and the output (px) is never quantized
-        assert set(node.input[1:]) <= initializers, node.name
-        assert node.output[0] not in quantize_inputs, node.name
-    for node in nodes:
-        if node.op_type == "ConvTranspose":  # no int8 kernel on the CPU EP: float weights
-            assert set(node.input[1:]) <= initializers, node.name
-        elif node.op_type not in ("QuantizeLinear", "DequantizeLinear"):
-            outside_network = not node.name.startswith("/network/")
-            # resize-in, flip blend, resize-back, rescale: float all the way
-            assert not (outside_network and set(node.input) & dequantized), node.name
-    assert model.graph.output[0].name == "disparity"
-    meta = {p.key: p.value for p in model.metadata_props}
-    assert (
-        meta["mrm.trained"] == "true"
-        and meta["mrm.net_width"] == "128"
-        and "int8" in meta["mrm.quantization"]
-    )
-    assert "mean rel error" in printed and "speed CPU" in printed and "speed-up" in printed
+    xml, binary = ir_paths(output)
+    assert sorted(p.name for p in output.parent.iterdir() if p.name.startswith("int8")) == [
+        "int8.bin",
+        "int8.onnx",
+        "int8.xml",
+    ]
+    wrapper = onnx.load(str(output))
+    (node,) = wrapper.graph.node
+    attributes = {a.name: onnx.helper.get_attribute_value(a) for a in node.attribute}
+    assert (node.op_type, node.domain) == ("EPContext", "com.microsoft")
+    assert attributes["ep_cache_context"] == b"int8.xml" and attributes["embed_mode"] == 0
+    assert [i.name for i in wrapper.graph.input] == ["image"]
+    assert [o.name for o in wrapper.graph.output] == ["disparity", "uncertainty"]
+    meta = {p.key: p.value for p in wrapper.metadata_props}
+    assert (meta["mrm.trained"], meta["mrm.net_width"]) == ("true", "128")
+    assert meta["mrm.quantization"] == QUANTIZATION_TAG
+    ir = ov.Core().read_model(str(xml))
+    fake_quantize = [op for op in ir.get_ops() if op.get_type_name() == "FakeQuantize"]
+    assert len(fake_quantize) >= 20
+    assert binary.stat().st_size < 60e6  # int8 weights: ~1 byte per parameter (42.6 M), not 4
+    assert "mean rel error" in printed and f"{len(fake_quantize)} FakeQuantize" in printed
 
 
-def test_int8_disparity_stays_close_to_fp32_pytorch_on_held_out_images(quantized) -> None:
+def test_service_runs_int8_on_openvino_close_to_fp32_pytorch_on_held_out_images(quantized) -> None:
     output, checkpoint, _ = quantized
     graph = DisparityGraph(load_checkpoint(checkpoint), NET_SIZE, True).eval()
-    session = ort.InferenceSession(str(output), providers=["CPUExecutionProvider"])
+    session = load_session(output, SessionConfig())
+    assert session.provider == OPENVINO_EP and session.info.metadata["mrm.quantization"] == QUANTIZATION_TAG
+    assert session.precision == f"int8+{resolve_precision('auto')}"
     errors = []
-    for image in [
-        read_rgb(OBJECT_FRAMES / "000000.png"),
-        cv2.resize(read_rgb(OBJECT_FRAMES / "000001.png"), (640, 480)),
-    ]:
-        batch = image[None]
-        (int8_px,) = session.run(["disparity"], {"image": batch})
+    for image in [read_rgb(HELD_OUT[0]), cv2.resize(read_rgb(KITTI_2015_LEFT), (640, 480))]:
+        int8_px, uncertainty_px = session.predict_with_uncertainty(image)
         with torch.no_grad():
-            fp32_px = graph(torch.from_numpy(batch)).numpy()
-        assert int8_px.shape == fp32_px.shape
+            fp32_px = graph(torch.from_numpy(image[None])).numpy()[0]
+        assert int8_px.shape == fp32_px.shape == uncertainty_px.shape
         assert np.abs(fp32_px).mean() > 1.0  # He-init weights: disparities of several px
         errors.append(relative_errors(fp32_px, int8_px))
     rel = np.concatenate(errors)
-    # measured ~1e-3 mean / ~4e-3 p99 (He-init weights, 128x256); trained weights have other statistics
     assert rel.mean() < 1e-2 and np.percentile(rel, 99) < 5e-2
-    assert rel.max() > 0  # it is a different graph, not the fp32 one
+    assert rel.max() > 1e-4  # a different computation, not the fp32 graph
+
+
+def test_the_cpu_provider_refuses_an_int8_model_in_one_line(quantized) -> None:
+    output, _, _ = quantized
+    with pytest.raises(
+        ModelLoadError, match="EPContext node generated by 'OpenVINOExecutionProvider'"
+    ) as exc:
+        load_session(output, SessionConfig(provider="cpu"))
+    assert "\n" not in str(exc.value) and CPU_EP in str(exc.value)
+
+
+def test_an_error_over_the_limit_writes_nothing(tmp_path: Path, capsys) -> None:
+    (tmp_path / "verify").mkdir()
+    shutil.copy(HELD_OUT[0], tmp_path / "verify" / "left.png")
+    output = tmp_path / "out" / "m.onnx"
+    argv = ["--random-init", "--output", str(output), *ARGS, "--verify-images", str(tmp_path / "verify")]
+    code = main([*argv, "--quantize", "int8", "--max-int8-error", "0"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1
+    assert err[-1].startswith("mrm-export: error: int8 mean relative error") and "exceeds 0.000%" in err[-1]
+    assert list(output.parent.iterdir()) == []  # no model, no IR, no temporary folder
+
+
+def test_empty_calibration_dir_fails_in_one_line(tmp_path: Path, capsys) -> None:
+    (tmp_path / "empty").mkdir()
+    argv = ["--random-init", "--output", str(tmp_path / "m.onnx"), *ARGS]
+    code = main([*argv, "--quantize", "int8", "--calibration-dir", str(tmp_path / "empty")])
+    assert code == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("mrm-export: error: no images") and not (tmp_path / "m.onnx").exists()
+
+
+@pytest.mark.parametrize("flag", [["--calibration-dir", "."], ["--max-int8-error", "0.01"]])
+def test_int8_options_need_quantize(flag: list[str], tmp_path: Path, capsys) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["--random-init", "--output", str(tmp_path / "m.onnx"), *flag])
+    assert exc.value.code == 2 and "only apply to --quantize int8" in capsys.readouterr().err
 
 
 def test_relative_errors_floor_at_one_percent_of_the_maximum() -> None:
     fp32 = np.array([[100.0, 10.0, 0.0]], dtype=np.float32)
     int8 = np.array([[101.0, 10.5, 0.5]], dtype=np.float32)
     np.testing.assert_allclose(relative_errors(fp32, int8), [0.01, 0.05, 0.5])
-
-
-def test_empty_calibration_dir_fails_in_one_line(tmp_path: Path, capsys) -> None:
-    (tmp_path / "empty").mkdir()
-    empty = str(tmp_path / "empty")
-    argv = ["--random-init", "--output", str(tmp_path / "m.onnx"), "--net-size", "64x128"]
-    code = main([*argv, "--quantize", "int8", "--calibration-dir", empty])
-    assert code == 1
-    err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1].startswith("mrm-export: error: no images") and not (tmp_path / "m.onnx").exists()

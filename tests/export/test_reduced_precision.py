@@ -1,5 +1,6 @@
 """Reduced precision against fp32 on real images: the exported graph through OpenVINO with bf16 inference
-precision, and the int8 QDQ model of `export.quantize` through the CPU EP and OpenVINO.
+precision, and the NNCF int8 model of `export.quantize` through OpenVINO (its only provider) with what NNCF left
+float in bf16 (the service's default on AMX CPUs) and in f32.
 
 Error per image: mean |d - d_fp32| / mean |d_fp32| (the "mean relative" error), d_fp32 from onnxruntime's CPU
 EP in float32 on the same graph. Tolerances below.
@@ -62,7 +63,7 @@ def int8_model(fp32_model: Path) -> Path:
     from export.quantize import quantize_model
 
     path = fp32_model.with_name("int8-noflip.onnx")
-    quantize_model(fp32_model, path, list(CALIBRATION), evaluation_images=list(EVALUATION), timing_runs=1)
+    quantize_model(fp32_model, path, list(CALIBRATION), list(EVALUATION))
     return path
 
 
@@ -85,9 +86,9 @@ def errors_on(model: Path, provider: str, hint: str | None, references: list) ->
 
 
 def bench_providers() -> list[str]:
-    import onnxruntime as ort
+    from service.openvino import available_providers
 
-    return list(ort.get_available_providers())
+    return available_providers()
 
 
 def test_openvino_bf16_matches_fp32(fp32_model: Path, references: list) -> None:
@@ -108,11 +109,9 @@ def test_references_are_realistic_disparities(references: list) -> None:
         assert 1.0 < float(np.mean(ref)) < 100.0 and float(np.min(ref)) >= 0.0
 
 
-def test_int8_cpu_matches_fp32(int8_model: Path, references: list) -> None:
-    errors = errors_on(int8_model, bench.CPU_EP, None, references)
+@pytest.mark.parametrize("hint", ["bf16", "f32"])
+def test_int8_openvino_matches_fp32(hint: str, int8_model: Path, references: list) -> None:
+    """bf16: how the service runs the int8 model on AMX CPUs (precision auto)."""
+    errors = errors_on(int8_model, bench.OPENVINO_EP, hint, references)
     assert max(errors) <= INT8_TOLERANCE, f"mean relative errors {errors} > {INT8_TOLERANCE}"
-
-
-def test_int8_openvino_matches_fp32(int8_model: Path, references: list) -> None:
-    errors = errors_on(int8_model, bench.OPENVINO_EP, "f32", references)
-    assert max(errors) <= INT8_TOLERANCE, f"mean relative errors {errors} > {INT8_TOLERANCE}"
+    assert min(errors) > 1e-4, errors  # quantized: not the fp32 arithmetic

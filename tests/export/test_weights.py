@@ -392,6 +392,10 @@ def _tf_reference(prefix: Path, rgb: np.ndarray) -> np.ndarray:
 
 
 @pytest.mark.slow
+def _props(path: Path) -> dict[str, str]:
+    return {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
+
+
 def test_fetch_from_a_mirror_gives_the_tf_networks_disparity(
     server: FakeServer, cache: Path, tmp_path: Path, full_checkpoint: Path, capsys
 ) -> None:
@@ -431,6 +435,21 @@ def test_fetch_from_a_mirror_gives_the_tf_networks_disparity(
     code, _, err = run_fetch(capsys, NAME, "--source", url, *again, *options)
     assert code == 0, err
     assert len(server.requests) == 1 and files_under(tmp_path / "again") == [f"{NAME}.onnx", f"{NAME}.pt"]
+    # int8 into a third folder: the IR beside the ONNX, the same provenance; up to date only as int8.
+    int8 = tmp_path / "int8"
+    quantize = ["--output-dir", str(int8), *options, "--quantize", "int8"]
+    code, stdout, err = run_fetch(capsys, NAME, "--source", url, *quantize)
+    assert code == 0, err
+    assert files_under(int8) == sorted(f"{NAME}{suffix}" for suffix in (".bin", ".onnx", ".pt", ".xml"))
+    int8_props = {p.key: p.value for p in onnx.load(str(int8 / f"{NAME}.onnx")).metadata_props}
+    assert int8_props["mrm.source_sha256"] == sha and "int8" in int8_props["mrm.quantization"]
+    code, stdout, err = run_fetch(capsys, NAME, "--source", url, *quantize)
+    assert code == 0 and "up to date" in stdout, err
+    code, stdout, err = run_fetch(capsys, NAME, "--source", url, "--output-dir", str(int8), *options)
+    assert (
+        code == 0 and "up to date" not in stdout and "mrm.quantization" not in _props(int8 / f"{NAME}.onnx")
+    )
+
     # Again into the first folder: up to date, nothing requested or rewritten.
     mtime = (out / f"{NAME}.onnx").stat().st_mtime_ns
     code, stdout, err = run_fetch(capsys, NAME, "--source", url, "--output-dir", str(out), *options)

@@ -1,5 +1,5 @@
-"""`mrm-export` from a built wheel, run in an empty directory: everything it needs (the verification image
-included) ships inside the package. Slow: builds the wheel in an isolated environment (setuptools from PyPI)."""
+"""`mrm-export` (fp32 and int8) from a built wheel, run in an empty directory: everything it needs (the
+verification image and the int8 calibration frames included) ships inside the package. Slow: builds the wheel in an isolated environment (setuptools from PyPI)."""
 
 from __future__ import annotations
 
@@ -60,3 +60,13 @@ def test_installed_wheel_exports_and_verifies_in_an_empty_directory(tmp_path: Pa
     model = onnx.load(str(cwd / "m.onnx"), load_external_data=False)
     info = parse_metadata({p.key: p.value for p in model.metadata_props})
     assert (info.net_height, info.net_width, info.trained) == (128, 256, False)
+
+    # int8 from the wheel too: the packaged calibration frames, the limit lifted (an untrained network's
+    # ~0.01 px disparities miss the 1 % bar; the bar itself is tests/export/test_quantize.py's)
+    int8 = [*argv[:-1], "int8.onnx", "--quantize", "int8", "--max-int8-error", "1"]
+    done = subprocess.run(
+        [sys.executable, *int8], env=env, cwd=cwd, capture_output=True, text=True, timeout=900
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "calibration 3 images" in done.stdout and "wrote int8.onnx" in done.stdout
+    assert {p.name for p in cwd.iterdir()} == {"m.onnx", "int8.onnx", "int8.xml", "int8.bin"}

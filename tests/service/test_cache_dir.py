@@ -6,12 +6,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import onnxruntime as ort
 import pytest
 
 from service.app import load_configured_session
 from service.cli import build_parser, settings_from
 from service.contract import OPENVINO_EP
+from service.openvino import available_providers
 from service.settings import Settings
 
 
@@ -23,7 +23,7 @@ def test_cache_dir_from_the_environment_and_the_flag(tmp_path: Path, monkeypatch
 
 
 def test_openvino_fills_the_cache_and_answers_alike_from_it(model_path: Path, tmp_path: Path) -> None:
-    assert OPENVINO_EP in ort.get_available_providers(), "install the serve extra (onnxruntime-openvino)"
+    assert OPENVINO_EP in available_providers(), "install the serve extra (onnxruntime-ep-openvino)"
     settings = Settings(model_path=model_path, cache_dir=tmp_path, provider="openvino", warmup_runs=0)
     image = np.random.default_rng(0).integers(0, 256, size=(64, 96, 3), dtype=np.uint8)
     first = load_configured_session(settings).predict(image)

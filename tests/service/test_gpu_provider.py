@@ -1,11 +1,12 @@
 """The GPU settings (`MRM_PROVIDER=cuda|tensorrt`) on a machine without a GPU: the provider chain each setting
 asks onnxruntime for, the fallback to the CPU provider with its one warning line, and what /v1/model then
 says. Real onnxruntime sessions on tests/tiny_onnx.py's graph; where the onnxruntime build has no CUDA EP
-(onnxruntime-openvino here), the "available but fails to start" case is made by listing the CUDA EP as
+(mainline onnxruntime with the OpenVINO plugin here), the "available but fails to start" case is made by listing the CUDA EP as
 available: onnxruntime is then really asked for it and really starts without it."""
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 
@@ -14,7 +15,7 @@ import pytest
 import tomllib
 
 from service import session as session_module
-from service.contract import CPU_EP, CUDA_EP, OPENVINO_EP, TENSORRT_EP
+from service.contract import CPU_EP, CUDA_EP, TENSORRT_EP
 from service.session import GPU_CHAINS, SessionConfig, load_session
 from service.settings import PROVIDERS, Settings
 from tests.conftest import REPO
@@ -30,14 +31,14 @@ def _warnings(caplog: pytest.LogCaptureFixture) -> list[str]:
 def test_every_setting_maps_to_its_provider_chain(tmp_path: Path) -> None:
     config = SessionConfig(cache_dir=tmp_path)
     chain = session_module._provider_chain
-    assert chain(CPU_EP, 2, "f32", config) == [CPU_EP]
-    assert chain(CUDA_EP, 2, "f32", config) == [CUDA_EP, CPU_EP]
-    trt, cuda, cpu = chain(TENSORRT_EP, 2, "f32", config)
+    assert chain(CPU_EP, config) == [CPU_EP]
+    assert chain(CUDA_EP, config) == [CUDA_EP, CPU_EP]
+    trt, cuda, cpu = chain(TENSORRT_EP, config)
     assert (trt[0], cuda, cpu) == (TENSORRT_EP, CUDA_EP, CPU_EP)
     assert trt[1] == {"trt_engine_cache_enable": "True", "trt_engine_cache_path": str(tmp_path)}
-    (ov, ov_options), last = chain(OPENVINO_EP, 2, "bf16", config)
-    assert (ov, last, ov_options["cache_dir"]) == (OPENVINO_EP, CPU_EP, str(tmp_path))
-    assert "cache_dir" not in chain(OPENVINO_EP, 2, "bf16", SessionConfig())[0][1]
+    openvino = json.loads(session_module._openvino_options(2, "bf16", config)["load_config"])["CPU"]
+    assert openvino["CACHE_DIR"] == str(tmp_path)
+    assert "CACHE_DIR" not in session_module._openvino_options(2, "bf16", SessionConfig())["load_config"]
     assert GPU_CHAINS == {"cuda": (CUDA_EP,), "tensorrt": (TENSORRT_EP, CUDA_EP)}
     assert set(PROVIDERS) == {"auto", "cpu", "openvino", "cuda", "tensorrt"}
     assert Settings(provider="tensorrt").provider == "tensorrt"

@@ -49,7 +49,7 @@ def _image_requirements() -> list[Requirement]:
 def test_every_requirement_of_the_image_is_pinned_within_its_specifier() -> None:
     entries = _lock_entries()
     requirements = _image_requirements()
-    assert {"fastapi", "onnxruntime-openvino", "numpy", "setuptools"} <= {
+    assert {"fastapi", "onnxruntime", "onnxruntime-ep-openvino", "numpy", "setuptools"} <= {
         canonicalize_name(r.name) for r in requirements
     }
     for requirement in requirements:

@@ -1,6 +1,7 @@
 """service/png16.py: the 16-bit PNG writer decodes, with Pillow's independent decoder, to exactly the values it
 was given, and to the same values as Pillow's own encoder at any zlib level (the format is lossless: the filter
-and the zlib level change the bytes, never the pixels)."""
+and the deflate level change the bytes, never the pixels). The serve extra installs ISA-L (`isal`), which
+service/png16.py then compresses with: checked here, so a lost dependency does not pass unnoticed."""
 
 from __future__ import annotations
 
@@ -51,7 +52,7 @@ def test_decodes_to_the_same_values_as_given_and_as_pillows_encoder(values: np.n
     np.testing.assert_array_equal(_decode(ours), values)
     for level in (1, 6):
         np.testing.assert_array_equal(_decode(_pillow_png(values, level)), _decode(ours))
-    np.testing.assert_array_equal(_decode(png16_bytes(values, level=9)), values)
+    np.testing.assert_array_equal(_decode(png16_bytes(values, level=3)), values)  # ISA-L's highest level
 
 
 def test_encode_png16_keeps_its_values_and_is_no_larger_than_before() -> None:
@@ -62,6 +63,14 @@ def test_encode_png16_keeps_its_values_and_is_no_larger_than_before() -> None:
     expected = np.rint(np.clip(np.where(np.isfinite(disp) & (disp > 0), disp, 0) * 256, 0, 65535))
     np.testing.assert_array_equal(_decode(body), expected.astype(np.uint16))
     assert len(body) <= len(_pillow_png(expected.astype(np.uint16), 1))
+
+
+def test_the_serve_extra_compresses_with_isal() -> None:
+    from isal import isal_zlib
+
+    from service import png16
+
+    assert png16.deflate is isal_zlib
 
 
 @pytest.mark.parametrize(

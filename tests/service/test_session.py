@@ -10,25 +10,24 @@ from pathlib import Path
 
 import numpy as np
 import onnx
-import onnxruntime as ort
 import pytest
 
 from service.contract import CPU_EP, OPENVINO_EP
 from service.errors import ModelLoadError
+from service.openvino import available_providers, provider_options
 from service.session import (
     DepthSession,
     SessionConfig,
     available_cores,
     cpu_flags,
     load_session,
-    openvino_provider_options,
     resolve_precision,
 )
 from tests.service.conftest import NET_SIZE, ReferenceDisparities, Variant
 from tests.tiny_onnx import tiny_disparity
 
-HAS_OPENVINO = OPENVINO_EP in ort.get_available_providers()
-#: Where the serve extra installs onnxruntime-openvino (pyproject.toml); plain onnxruntime elsewhere.
+HAS_OPENVINO = OPENVINO_EP in available_providers()
+#: Where the serve extra installs the onnxruntime-ep-openvino plugin (pyproject.toml); plain onnxruntime elsewhere.
 OPENVINO_PLATFORM = sys.platform == "linux" and platform.machine() == "x86_64"
 
 
@@ -37,7 +36,7 @@ def _has_openvino_else_check_its_absence(model_path: Path) -> bool:
     the service does without it (`auto` on the CPU provider, `openvino` a ModelLoadError) and returns False:
     the OpenVINO tests then have nothing more to check there, and none is skipped."""
     assert HAS_OPENVINO or not OPENVINO_PLATFORM, (
-        "no OpenVINO EP: install the serve extra (onnxruntime-openvino)"
+        "no OpenVINO EP: install the serve extra (onnxruntime-ep-openvino)"
     )
     if HAS_OPENVINO:
         return True
@@ -141,12 +140,19 @@ def test_precision_auto_is_bf16_only_where_the_cpu_runs_it(tmp_path: Path) -> No
     assert cpu_flags(tmp_path / "absent") == frozenset()
 
 
-def test_openvino_options_fix_the_batch_and_carry_the_precision() -> None:
-    options = openvino_provider_options(3, "bf16")
-    assert options["num_of_threads"] == "3" and options["num_streams"] == "1"
-    assert json.loads(options["load_config"]) == {"CPU": {"INFERENCE_PRECISION_HINT": "bf16"}}
+def test_openvino_options_fix_the_batch_and_carry_threads_streams_precision_cache(tmp_path: Path) -> None:
+    """The plugin reads the CPU settings only from load_config (service.openvino)."""
+    options = provider_options(3, "bf16")
+    assert json.loads(options["load_config"]) == {
+        "CPU": {"INFERENCE_PRECISION_HINT": "bf16", "INFERENCE_NUM_THREADS": "3", "NUM_STREAMS": "1"}
+    }
     assert options["reshape_input"].startswith("image[1,1..")
-    assert openvino_provider_options(2, "f32", {"num_streams": "2"})["num_streams"] == "2"  # overrides win
+    cached = json.loads(provider_options(2, "f32", streams=2, cache_dir=tmp_path)["load_config"])["CPU"]
+    assert (cached["NUM_STREAMS"], cached["CACHE_DIR"]) == ("2", str(tmp_path))
+    assert (
+        provider_options(2, "f32", {"reshape_input": "image[1,64,64,3]"})["reshape_input"]
+        == "image[1,64,64,3]"
+    )
 
 
 def test_cpu_provider_reports_f32(cpu_session: DepthSession) -> None:
@@ -179,10 +185,13 @@ def test_openvino_session_serves_any_size_and_batches(
 def test_auto_falls_back_to_cpu_when_openvino_fails(model_path: Path) -> None:
     if not _has_openvino_else_check_its_absence(model_path):
         return
-    broken = SessionConfig(provider="auto", openvino_options={"precision": "NOT-A-PRECISION"})
+    bad = {"load_config": json.dumps({"CPU": {"INFERENCE_PRECISION_HINT": "NOT-A-PRECISION"}})}
+    broken = SessionConfig(provider="auto", openvino_options=bad)
     assert load_session(model_path, broken).providers == (CPU_EP,)
-    strict = SessionConfig(provider="openvino", openvino_options={"precision": "NOT-A-PRECISION"})
-    with pytest.raises(ModelLoadError, match="OpenVINOExecutionProvider did not initialise"):
+    strict = SessionConfig(provider="openvino", openvino_options=bad)
+    with pytest.raises(
+        ModelLoadError, match=r"could not load .*OpenVINOExecutionProvider: .*NOT-A-PRECISION"
+    ):
         load_session(model_path, strict)
 
 

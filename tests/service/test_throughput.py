@@ -12,8 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from service.openvino import provider_options
 from service.predict import main
-from service.session import SessionConfig, load_session, openvino_provider_options
+from service.session import SessionConfig, load_session
 from service.throughput import ordered_map
 from tests.service.conftest import Variant
 
@@ -67,9 +68,7 @@ def test_jobs_must_be_positive(model_path: Path, folder: Path, tmp_path: Path, c
 
 
 def test_streams_reach_the_openvino_options(model_path: Path) -> None:
-    options = openvino_provider_options(2, "bf16", streams=3)
-    assert options["num_streams"] == "3" and '"NUM_STREAMS": "3"' in options["load_config"]
-    assert "NUM_STREAMS" not in openvino_provider_options(2, "bf16")["load_config"]
+    assert '"NUM_STREAMS": "3"' in provider_options(2, "bf16", streams=3)["load_config"]
     session = load_session(model_path, SessionConfig(streams=2))  # auto: OpenVINO where installed
     assert session.predict_batch(np.zeros((1, 32, 48, 3), np.uint8)).shape == (1, 32, 48)
 
