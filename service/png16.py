@@ -12,6 +12,7 @@ from __future__ import annotations
 import struct
 import types
 import zlib
+from collections.abc import Callable
 
 import numpy as np
 
@@ -34,8 +35,13 @@ def _chunk(kind: bytes, payload: bytes) -> bytes:
     return b"".join((struct.pack(">I", len(payload)), kind, payload, struct.pack(">I", crc)))
 
 
-def png16_bytes(values: np.ndarray, level: int = ZLIB_LEVEL) -> bytes:
-    """(H, W) uint16 -> a greyscale 16-bit PNG file (big-endian samples, filter Sub on every row).
+def png16_bytes(
+    values: np.ndarray,
+    level: int = ZLIB_LEVEL,
+    compress: Callable[[memoryview, int], bytes] = deflate.compress,
+) -> bytes:
+    """(H, W) uint16 -> a greyscale 16-bit PNG file (big-endian samples, filter Sub on every row), the pixel
+    data deflated by `compress(data, level)` (a zlib-format stream: ISA-L's by default, `zlib.compress` too).
 
     Raises ValueError for another dtype or rank, or an empty array.
     """
@@ -53,7 +59,7 @@ def png16_bytes(values: np.ndarray, level: int = ZLIB_LEVEL) -> bytes:
         (
             PNG_SIGNATURE,
             _chunk(b"IHDR", header),
-            _chunk(b"IDAT", deflate.compress(rows.data, level)),
+            _chunk(b"IDAT", compress(rows.data, level)),
             _chunk(b"IEND", b""),
         )
     )
