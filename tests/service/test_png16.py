@@ -54,7 +54,9 @@ def test_decodes_to_the_same_values_as_given_and_as_pillows_encoder(values: np.n
     for level in (1, 6):
         np.testing.assert_array_equal(_decode(_pillow_png(values, level)), _decode(ours))
     np.testing.assert_array_equal(_decode(png16_bytes(values, level=3)), values)  # ISA-L's highest level
-    np.testing.assert_array_equal(_decode(png16_bytes(values, compress=zlib.compress)), values)  # the fallback
+    np.testing.assert_array_equal(
+        _decode(png16_bytes(values, compress=zlib.compress)), values
+    )  # the fallback
 
 
 def test_encode_png16_keeps_its_values_and_is_no_larger_than_before() -> None:
