@@ -280,7 +280,8 @@ def test_a_disconnect_mid_upload_is_one_info_line_and_a_499(guarded: ServerProce
     new_log = guarded.log()[log_start:]
     lines = [line for line in new_log.splitlines() if "disconnected" in line]
     assert len(lines) == 1 and " INFO " in lines[0], new_log
-    assert "Traceback" not in new_log and "500" not in new_log
+    # no 500 in an access line (a bare "500" could be part of a random request id)
+    assert "Traceback" not in new_log and '" 500' not in new_log
 
 
 def test_requests_whose_client_left_while_queued_are_not_run(model_path: Path) -> None:
