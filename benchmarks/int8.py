@@ -172,9 +172,10 @@ def build_parser() -> OneLineArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """0 when it ran; 1 (one line) when a model is missing or a session did not load; 2 for bad arguments."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     if args.runs < 1 or args.warmup < 1:
-        build_parser().error("--runs and --warmup must be at least 1")
+        parser.error("--runs and --warmup must be at least 1")
     from service.errors import ModelLoadError
 
     try:

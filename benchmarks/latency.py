@@ -669,7 +669,7 @@ def run_bench(plan: Plan, command: str) -> Report:
         if flip not in references:
             references[flip] = reference_disparity(plan.models[key], image, max_threads)
         if name in HTTP_CONFIGS:
-            results.append(_http_job(plan, name, threads, upload, floor))
+            results.append(_http_job(plan, name, threads, upload, references[flip], floor))
             continue
         provider, _, needs_int8 = ENGINE_CONFIGS[name]
         model = plan.models.get(("int8" if flip else "int8-noflip") if needs_int8 else key)
@@ -686,14 +686,16 @@ def run_bench(plan: Plan, command: str) -> Report:
     return Report(command, machine_info(), str(plan.image_path), (width, height), floor, tuple(results))
 
 
-def _http_job(plan: Plan, name: str, threads: int, upload: bytes, floor: Floor) -> Result:
-    """One HTTP configuration: the flip model (or the int8 one) served, errors against fp32 on the CPU EP."""
+def _http_job(
+    plan: Plan, name: str, threads: int, upload: bytes, reference: np.ndarray, floor: Floor
+) -> Result:
+    """One HTTP configuration: the flip model (or the int8 one) served; `reference` is the fp32 flip model's
+    `cpu-fp32` disparity of the upload (the frame decoded as the service decodes it)."""
     model = plan.models.get("int8" if HTTP_CONFIGS[name] else "flip")
     if console_script("mrm-serve") is None:
         return skipped(name, threads, True, "mrm-serve is not installed")
     if model is None:
         return skipped(name, threads, True, "no int8 model given")
-    reference = reference_disparity(plan.models["flip"], decode_rgb(upload), max(plan.threads))
     return run_http(
         name, model, upload, reference, floor, threads, plan.warmup, plan.runs, plan.ready_timeout_s
     )
@@ -857,7 +859,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         with tempfile.TemporaryDirectory(prefix="mrm-bench-") as tmp:
             models: dict[str, Path] = {}
             if args.export_random:
-                int8 = any(n in args.configs and n != HTTP_CONFIG for n in INT8_CONFIGS)
+                int8 = any(name in INT8_CONFIGS for name in args.configs)
                 models.update(export_random(Path(tmp), args.net_size, args.calibration_dir, int8))
             for key, path in (
                 ("flip", args.model),

@@ -136,14 +136,14 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _quantize(args: argparse.Namespace, fp32_path: Path, verify_images: list[Path] | None) -> None:
-    """int8 of the verified fp32 export at `fp32_path` into --output, its report to stdout."""
-    from export.onnx_export import images_in, packaged_verify_frame
-    from export.quantize import MAX_REL_ERROR, format_report, packaged_calibration_images, quantize_model
+    """int8 of the verified fp32 export at `fp32_path` into --output (evaluated on the verification images),
+    its report to stdout."""
+    from export.onnx_export import images_in
+    from export.quantize import MAX_REL_ERROR, format_report, quantize_model
 
-    calibration = images_in(args.calibration_dir) if args.calibration_dir else packaged_calibration_images()
+    calibration = images_in(args.calibration_dir) if args.calibration_dir else None
     limit = MAX_REL_ERROR if args.max_int8_error is None else args.max_int8_error
-    evaluation = verify_images or [packaged_verify_frame()]
-    report = quantize_model(fp32_path, args.output, calibration, evaluation, max_rel_error=limit)
+    report = quantize_model(fp32_path, args.output, calibration, verify_images, max_rel_error=limit)
     sys.stdout.write(format_report(report) + "\n")
 
 

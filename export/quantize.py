@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from export.onnx_export import ExportError, check_contract, make_session, read_rgb
+from export.onnx_export import ExportError, check_contract, make_session, packaged_verify_frame, read_rgb
 from service.contract import CPU_EP, INPUT_NAME, META_QUANTIZATION, OPENVINO_EP, OUTPUT_NAME
 
 log = logging.getLogger(__name__)
@@ -186,15 +186,21 @@ def _move_into_place(work: Path, output: Path) -> None:
 def quantize_model(
     fp32_model: Path,
     output: Path,
-    calibration_images: Sequence[Path],
-    evaluation_images: Sequence[Path],
+    calibration_images: Sequence[Path] | None = None,
+    evaluation_images: Sequence[Path] | None = None,
     *,
     max_rel_error: float = MAX_REL_ERROR,
 ) -> QuantizationReport:
     """Write the int8 model of `fp32_model` to `output` (+ its IR, module docstring) and measure it.
 
+    `calibration_images` default to the packaged frames (`packaged_calibration_images`), `evaluation_images` to
+    the packaged verification frame (`export.onnx_export.packaged_verify_frame`), which is not one of them.
     Raises `ExportError` (one line; nothing written) when there is nothing to calibrate or evaluate on, when the
     wrapper breaks the contract, or when the mean relative error exceeds `max_rel_error`."""
+    if calibration_images is None:
+        calibration_images = packaged_calibration_images()
+    if evaluation_images is None:
+        evaluation_images = [packaged_verify_frame()]
     if not calibration_images or not evaluation_images:
         raise ExportError("int8 needs calibration and evaluation images")
     output = Path(output)

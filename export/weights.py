@@ -388,16 +388,6 @@ def is_up_to_date(
     return quantized == int8 and all(props.get(key) == value for key, value in wanted.items())
 
 
-def _quantize(fp32_path: Path, output: Path, verify_images: Sequence[Path] | None) -> None:
-    """`export.quantize.quantize_model` with mrm-export's defaults (packaged calibration frames, evaluation on
-    the verification images)."""
-    from export.onnx_export import packaged_verify_frame
-    from export.quantize import packaged_calibration_images, quantize_model
-
-    evaluation = list(verify_images) if verify_images else [packaged_verify_frame()]
-    quantize_model(fp32_path, output, packaged_calibration_images(), evaluation)
-
-
 def fetch_model(
     model: ReleasedModel,
     output_dir: Path,
@@ -450,5 +440,7 @@ def fetch_model(
                 extra_metadata={"mrm.source_sha256": artefact.sha256},
             )
             if int8:
-                _quantize(fp32_path, onnx_path, verify_images)
+                from export.quantize import quantize_model
+
+                quantize_model(fp32_path, onnx_path, evaluation_images=verify_images)
     return FetchResult(onnx_path, pt_path, artefact.sha256, artefact.origin, report=report)

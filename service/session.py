@@ -127,9 +127,8 @@ class DepthSession:
         self.has_uncertainty = has_uncertainty(tensor_specs(session.get_outputs()))
         #: the arithmetic: the OpenVINO hint, or "f32" on the plain CPU provider; "int8+<hint>" for an int8
         #: model (what NNCF quantized in int8, the rest at the hint)
-        self.precision = precision if self.provider == OPENVINO_EP else "f32"
-        if META_QUANTIZATION in info.metadata:  # int8 convolutions, the rest at the hint
-            self.precision = f"int8+{self.precision}"
+        hint = precision if self.provider == OPENVINO_EP else "f32"
+        self.precision = f"int8+{hint}" if META_QUANTIZATION in info.metadata else hint
         # Shrink the CPU arena back at the end of every run: without it the arena keeps the peak of the
         # largest image ever served (1.5 GB after warm-up at 384x1280); with it the extra regions are freed.
         self._run_options = ort.RunOptions()
