@@ -2,8 +2,8 @@
 KITTI frame: decoding the upload and encoding the 16-bit PNG answer, per encoder.
 
 Rows (each the median of `--runs` runs after one untimed run, all interleaved round by round):
-- `decode`: `service.codec.decode_image` of the PNG upload (Pillow);
-- `png16 isal`: `service.codec.encode_png16` as served (scale to x256 uint16, Sub filter, ISA-L level 1);
+- `decode`: `service.maps.codec.decode_image` of the PNG upload (Pillow);
+- `png16 isal`: `service.maps.codec.encode_png16` as served (scale to x256 uint16, Sub filter, ISA-L level 1);
 - `png16 zlib`: the same writer with the standard library's zlib at level 1 (the fallback without `isal`);
 - `pillow png`: Pillow's own 16-bit PNG encoder at compress_level 1 on the same uint16 map (the baseline of
   the ratio column: it tries every row filter).
@@ -41,8 +41,8 @@ def _pillow_png16(values: np.ndarray) -> bytes:
 
 def steps(upload: bytes, disp_px: np.ndarray) -> dict[str, Callable[[], bytes | np.ndarray]]:
     """The timed steps, by row name."""
-    from service.codec import PNG_SCALE, decode_image, encode_png16
-    from service.png16 import png16_bytes
+    from service.maps.codec import PNG_SCALE, decode_image, encode_png16
+    from service.maps.png16 import png16_bytes
 
     scaled = np.rint(np.clip(disp_px * PNG_SCALE, 0, 65535)).astype(np.uint16)
     return {
@@ -85,15 +85,15 @@ def build_parser() -> OneLineArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """0 when it ran, 1 (one line) for a missing file or a model that does not load, 2 for bad arguments."""
     args = build_parser().parse_args(argv)
+    from service.engine.session import SessionConfig, load_session
     from service.errors import ModelLoadError
-    from service.session import SessionConfig, load_session
 
     try:
         if not args.image.is_file():
             raise CliError(f"image not found: {args.image}")
         upload = args.image.read_bytes()
         session = load_session(args.model, SessionConfig(provider="cpu"))
-        from service.codec import decode_image
+        from service.maps.codec import decode_image
 
         disp_px = session.predict(decode_image(upload, max_pixels=100_000_000))
     except (CliError, ModelLoadError) as exc:

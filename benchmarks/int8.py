@@ -1,7 +1,7 @@
 """`python -m benchmarks.int8`: the int8 model against the bf16 graph, timed interleaved in one process, with
 the error of each on several real frames.
 
-Sessions, each as the service runs it (`service.session.load_session`, default settings but the provider and
+Sessions, each as the service runs it (`service.engine.session.load_session`, default settings but the provider and
 precision): `bf16` is the fp32 export (`--model`) on the OpenVINO EP with the bf16 hint (the service's default
 on AMX CPUs); `int8` is `mrm-export --quantize int8`'s model (`--model-int8`) on the OpenVINO EP, what NNCF left
 float in bf16; `int8-f32`, the same with the f32 hint. The reference of every error is the fp32 export on
@@ -67,7 +67,7 @@ class Row:
 
 def open_sessions(models: Mapping[str, Path], threads: int) -> dict[str, Any]:
     """The `SESSIONS` and the fp32 CPU reference (key "fp32-cpu"), as the service opens them."""
-    from service.session import SessionConfig, load_session
+    from service.engine.session import SessionConfig, load_session
 
     opened: dict[str, Any] = {
         "fp32-cpu": load_session(models["fp32"], SessionConfig(provider="cpu", threads=threads))

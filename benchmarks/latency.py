@@ -67,7 +67,7 @@ from service.contract import (
     ContractError,
     parse_metadata,
 )
-from service.openvino import available_providers
+from service.engine.openvino import available_providers
 
 PROG = "mrm-bench"
 DATA_DIR = Path(__file__).resolve().parents[1] / "tests" / "data"
@@ -290,11 +290,11 @@ def measure_floor(net_size: tuple[int, int], threads: Sequence[int], gemm_size: 
 
 def provider_options(provider: str, precision_hint: str | None, threads: int) -> dict[str, str]:
     """The OpenVINO EP options of a configuration (empty for the CPU EP): exactly the service's
-    (`service.openvino.provider_options`: one stream, batch fixed to 1, threads and the precision hint
+    (`service.engine.openvino.provider_options`: one stream, batch fixed to 1, threads and the precision hint
     through `load_config`)."""
     if provider != OPENVINO_EP:
         return {}
-    from service.openvino import provider_options as service_options
+    from service.engine.openvino import provider_options as service_options
 
     return service_options(threads, precision_hint or "f32")
 
@@ -303,7 +303,7 @@ def make_session(model: Path, provider: str, precision_hint: str | None, threads
     """An onnxruntime session running the graph on `provider` (the CPU EP takes what it cannot)."""
     import onnxruntime as ort
 
-    from service.openvino import add_openvino
+    from service.engine.openvino import add_openvino
 
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
@@ -510,13 +510,13 @@ def run_http(
     ready_timeout_s: float,
 ) -> Result:
     """POST /v1/depth (multipart field `image`, 16-bit PNG answer: the service's defaults) to a fresh
-    `mrm-serve`, each request followed by the same inference in this process (`service.session` with the
+    `mrm-serve`, each request followed by the same inference in this process (`service.engine.session` with the
     service's default settings, on the decoded upload). The latency is the client's; the overhead, served p50
     minus in-process p50, is what HTTP, multipart parsing, decoding, encoding and thread hops add. The error
     figure comes from one more request for the float32 .npy answer."""
     import httpx
 
-    from service.session import SessionConfig, load_session
+    from service.engine.session import SessionConfig, load_session
 
     base = Result(name, "?", "service default", threads, True, str(model))
     files = {"image": ("frame", upload, media_type(upload))}

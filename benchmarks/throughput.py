@@ -3,7 +3,7 @@
 N streams), in one process.
 
 Frames: the real frames of tests/data (KITTI 2015, the three KITTI object frames, Middlebury, SceneFlow),
-`--copies` times each, written as PNG files. Each round runs `service.predict.run` (decode, inference, 16-bit
+`--copies` times each, written as PNG files. Each round runs `service.offline.predict.run` (decode, inference, 16-bit
 PNG encode and write, as `mrm-predict` does) over all of them once per mode, the modes alternating round by
 round so a load spike hits both alike; images/s per mode is the median over `--rounds` rounds, and the ratio is
 throughput mode over latency mode. Each mode has its own session (streams are fixed when it is compiled),
@@ -47,11 +47,11 @@ def images_per_s(
     model: Path, frames: Sequence[Path], jobs_list: Sequence[int], rounds: int
 ) -> dict[int, list[float]]:
     """{jobs: images/s of each round}, the modes interleaved round by round."""
-    from service.answer import Camera, MapRequest
-    from service.codec import OutputFormat
-    from service.predict import PredictOptions, run
-    from service.quantity import Quantity
-    from service.session import SessionConfig, load_session
+    from service.engine.session import SessionConfig, load_session
+    from service.maps.answer import Camera, MapRequest
+    from service.maps.codec import OutputFormat
+    from service.maps.quantity import Quantity
+    from service.offline.predict import PredictOptions, run
 
     options = PredictOptions(
         MapRequest(Quantity.DISPARITY, OutputFormat.PNG, Camera()), max_pixels=40_000_000

@@ -370,18 +370,18 @@ def images_in(folder: Path) -> list[Path]:
 
 
 def _providers_to_verify() -> list[str]:
-    from service.openvino import available_providers
+    from service.engine.openvino import available_providers
 
     return [CPU_EP] + ([OPENVINO_EP] if OPENVINO_EP in available_providers() else [])
 
 
 def make_session(path: Path, provider: str, precision: str = "f32") -> Any:
     """An onnxruntime session on exactly `provider`; OpenVINO on its CPU device as the service runs it
-    (`service.openvino.provider_options`, precision hint `precision`, all cores); fails if it does not load."""
+    (`service.engine.openvino.provider_options`, precision hint `precision`, all cores); fails if it does not load."""
     import onnxruntime as ort
 
-    from service.openvino import add_openvino, provider_options
-    from service.session import available_cores
+    from service.engine.openvino import add_openvino, provider_options
+    from service.engine.session import available_cores
 
     options = ort.SessionOptions()
     options.log_severity_level = 3

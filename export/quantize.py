@@ -5,7 +5,7 @@ it), `nncf.quantize` (PERFORMANCE preset: symmetric int8 activations and per-cha
 correction) calibrates it on real frames, `openvino.save_model` writes the IR, and a one-node ONNX graph (an
 `EPContext` node of `com.microsoft`, `source=OpenVINOExecutionProvider`, `embed_mode=0`) wraps it with the
 contract's inputs, outputs and `mrm.*` metadata plus `mrm.quantization`. onnxruntime runs that wrapper on the
-OpenVINO plugin EP (`service.openvino`) and on nothing else: the CPU EP refuses it at load time.
+OpenVINO plugin EP (`service.engine.openvino`) and on nothing else: the CPU EP refuses it at load time.
 
 Files: OUTPUT (the wrapper) and, beside it, OUTPUT with the suffixes `.xml` and `.bin` (the IR it names); keep
 the three together. They are written in a temporary folder next to OUTPUT and renamed into place only after the
@@ -134,7 +134,7 @@ def wrapper_model(fp32_model: Path, xml_name: str) -> Any:
 
 def _run_all(model: Path, images: Sequence[Path], provider: str) -> list[np.ndarray]:
     """The disparity of each image through `model` on `provider` (OpenVINO: the service's precision hint)."""
-    from service.session import resolve_precision
+    from service.engine.session import resolve_precision
 
     session = make_session(model, provider, resolve_precision("auto"))
     short = provider.replace("ExecutionProvider", "")

@@ -6,7 +6,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
-# The page tests (tests/service/test_page.py) drive Debian's chromium; install it rather than let them skip.
+# The page tests (tests/service/http/test_page.py) drive Debian's chromium; install it rather than let them skip.
 if [ ! -x /usr/bin/chromium ]; then
   if [ "$(id -u)" -eq 0 ]; then sudo=(); elif command -v sudo >/dev/null; then sudo=(sudo -n); else
     echo "test.sh: /usr/bin/chromium is missing and this is not root: apt-get install chromium" >&2; exit 1

@@ -3,7 +3,7 @@
 On SIGTERM/SIGINT the server stops accepting connections and lets in-flight requests finish (at most
 `--shutdown-timeout-s`); then uvicorn re-raises the signal, so the process ends with that signal's status
 (143 in a shell for SIGTERM), as an orchestrator expects of a service that honoured it. Connection limits
-and timeouts (MRM_MAX_CONNECTIONS, MRM_HEADER_TIMEOUT_S, MRM_BODY_TIMEOUT_S, ...) are `service.server`'s.
+and timeouts (MRM_MAX_CONNECTIONS, MRM_HEADER_TIMEOUT_S, MRM_BODY_TIMEOUT_S, ...) are `service.http.server`'s.
 """
 
 from __future__ import annotations
@@ -17,10 +17,10 @@ import uvicorn
 from pydantic import ValidationError
 from uvicorn.config import STARTUP_FAILURE
 
-from service.app import create_app
 from service.cli_common import OneLineArgumentParser, fail, setup_logging
+from service.http.app import create_app
+from service.http.server import install_resource_error_filter, uvicorn_config
 from service.logs import configure_logging
-from service.server import install_resource_error_filter, uvicorn_config
 from service.settings import PROVIDERS, Settings
 
 PROG = "mrm-serve"

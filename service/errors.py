@@ -1,4 +1,4 @@
-"""Domain exceptions of the depth service; HTTP-free (their status codes are assigned in `service.handlers`).
+"""Domain exceptions of the depth service; HTTP-free (their status codes are assigned in `service.http.handlers`).
 
 Each carries a one-line, user-facing `detail`. Codec errors (`ImageError`) are shared with `mrm-predict`.
 """

@@ -44,7 +44,7 @@ def _header(scope: Scope) -> str | None:
 class RequestIdMiddleware:
     """Pure ASGI middleware: assigns the request id, exposes it to logs, adds it to the response headers.
 
-    It wraps `service.guard.ResponseGuardMiddleware`, the one last resort that answers (and logs once) a request
+    It wraps `service.http.guard.ResponseGuardMiddleware`, the one last resort that answers (and logs once) a request
     whose app raised, so that answer carries the id too.
     """
 

@@ -1,6 +1,6 @@
 """A tiny ONNX graph with the export's contract, for tests that need a servable model but not the network.
 
-Contract (service/session.py): input `image` uint8 (N, H, W, 3) with dynamic N/H/W, output `disparity` float32
+Contract (service/engine/session.py): input `image` uint8 (N, H, W, 3) with dynamic N/H/W, output `disparity` float32
 (N, H, W), and every `mrm.*` metadata key the service parses. Arithmetic, all in float32:
 
     disparity[n, y, x] = 0.1 * mean(image[n, y, x, :]) + offset + row_step * y

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from benchmarks import codec as bench
-from service.codec import encode_png16
+from service.maps.codec import encode_png16
 from tests.conftest import KITTI_LEFT
 from tests.tiny_onnx import write_tiny_model
 

@@ -187,7 +187,7 @@ def test_odd_sizes_and_batches_keep_their_shapes(session) -> None:
 
 def test_openvino_agrees_with_the_cpu_provider(trained_export, session) -> None:
     # the export extra installs the OpenVINO plugin EP on linux x86_64: it must be there
-    from service.openvino import available_providers
+    from service.engine.openvino import available_providers
 
     assert "OpenVINOExecutionProvider" in available_providers()
     openvino = onnx_export.make_session(trained_export[0].output, "OpenVINOExecutionProvider")

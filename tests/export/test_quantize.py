@@ -23,8 +23,8 @@ from export.quantize import QUANTIZATION_TAG, ir_paths, packaged_calibration_ima
 from export.wrapper import DisparityGraph
 from model.checkpoint import load_checkpoint
 from service.contract import CPU_EP, OPENVINO_EP
+from service.engine.session import SessionConfig, load_session, resolve_precision
 from service.errors import ModelLoadError
-from service.session import SessionConfig, load_session, resolve_precision
 from tests.conftest import DATA
 from tests.export.test_onnx_export import write_he_checkpoint
 

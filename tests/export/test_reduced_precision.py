@@ -86,7 +86,7 @@ def errors_on(model: Path, provider: str, hint: str | None, references: list) ->
 
 
 def bench_providers() -> list[str]:
-    from service.openvino import available_providers
+    from service.engine.openvino import available_providers
 
     return available_providers()
 

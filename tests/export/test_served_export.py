@@ -21,8 +21,8 @@ import pytest
 from fastapi.testclient import TestClient
 from PIL import Image
 
-from service.app import create_app
-from service.session import CPU_EP, OPENVINO_EP, SessionConfig, load_session
+from service.engine.session import CPU_EP, OPENVINO_EP, SessionConfig, load_session
+from service.http.app import create_app
 from service.settings import Settings
 from tests.conftest import KITTI_LEFT
 from tests.export.test_onnx_export import write_he_checkpoint

@@ -15,9 +15,9 @@ import numpy as np
 import uvicorn
 from PIL import Image
 
-from service.app import create_app, load_configured_session
-from service.server import uvicorn_config
-from service.session import DepthSession
+from service.engine.session import DepthSession
+from service.http.app import create_app, load_configured_session
+from service.http.server import uvicorn_config
 from service.settings import Settings
 from tests.service.conftest import free_port
 

@@ -22,7 +22,7 @@ import httpx
 import pytest
 from PIL import Image
 
-from service.session import resolve_precision
+from service.engine.session import resolve_precision
 from tests.conftest import KITTI_LEFT, REPO
 from tests.service.conftest import free_port
 

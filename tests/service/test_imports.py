@@ -11,8 +11,8 @@ from tests.conftest import REPO
 FORBIDDEN = ("model", "export", "torch", "torchvision", "tensorflow", "onnx")
 PROBE = f"""
 import importlib, pkgutil, sys
-import service, service.app
-service.app.create_app()
+import service, service.http.app
+service.http.app.create_app()
 for module in pkgutil.iter_modules(service.__path__):
     importlib.import_module(f"service.{{module.name}}")
 heavy = sorted(m for m in sys.modules if m.split(".")[0] in {FORBIDDEN!r})

@@ -12,7 +12,7 @@ import pytest
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
-from service.app import create_app
+from service.http.app import create_app
 from service.logs import NO_REQUEST, JsonFormatter, RequestIdFilter, configure_logging
 from service.request_id import accepted_id
 from service.settings import Settings

@@ -11,8 +11,8 @@ import cv2
 import numpy as np
 import pytest
 
-from service.codec import colorize
-from service.predict import main
+from service.maps.codec import colorize
+from service.offline.predict import main
 from tests.conftest import KITTI_LEFT
 from tests.tiny_onnx import tiny_disparity, write_tiny_model
 
@@ -116,6 +116,6 @@ def test_mp4_refuses_images_and_videos_refuse_image_formats(model: Path, clip: P
 
 
 def test_the_service_and_image_prediction_do_not_import_opencv() -> None:
-    probe = "import sys, service.app, service.predict, service.video; print('cv2' in sys.modules)"
+    probe = "import sys, service.http.app, service.offline.predict, service.offline.video; print('cv2' in sys.modules)"
     done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0 and done.stdout.strip() == "False", done.stderr

@@ -1,0 +1,1 @@
+"""HTTP: the FastAPI app, its dependencies, middleware, routes, the page and the server."""

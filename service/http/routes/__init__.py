@@ -1,0 +1,1 @@
+"""The HTTP routers: /v1 depth, model, operations, and the Open Inference Protocol under /v2."""

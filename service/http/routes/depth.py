@@ -1,0 +1,229 @@
+"""POST /v1/depth: image in, disparity, depth, uncertainty or a point cloud out.
+
+Admission (a place, or 503) -> read the body -> check its header (size, output size) -> in one inference
+slot: decode -> predict -> encode. Everything that holds a decoded image runs in the slot, so memory is
+bounded by `max_concurrency` images (see `service.engine.limiter`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from functools import partial
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Query, Request, Response
+
+from service.contract import ModelInfo
+from service.engine.memory import release_freed_memory
+from service.engine.session import DepthSession
+from service.errors import OutputTooLargeError
+from service.http.deps import LimiterDep, MetricsDep, SessionDep, SettingsDep
+from service.http.routes.ops import DetailResponse
+from service.http.upload import IMAGE_FIELD, read_image_bytes
+from service.maps.answer import Camera, MapRequest, Rendered, check_request, predict_maps, render
+from service.maps.codec import PNG_SCALE, OutputFormat, decode_image, encoded_size, peek_size
+from service.maps.pointcloud import DEFAULT_MAX_DEPTH_M, PLY_MEDIA_TYPE
+from service.maps.quantity import Quantity
+
+#: Focal lengths up to this are accepted: beyond any camera, and depth stays finite in float32.
+MAX_FOCAL_PX = 1e9
+#: Principal points within this many pixels of the origin are accepted (any real camera's is in the image).
+MAX_PRINCIPAL_POINT_PX = 1e9
+#: After an image of at least this many pixels, freed memory is handed back to the system (`service.engine.memory`).
+RELEASE_AFTER_PIXELS = 4_000_000
+
+router = APIRouter(tags=["depth"])
+
+_BINARY = {"schema": {"type": "string", "format": "binary"}}
+_REQUEST_BODY = {
+    "required": True,
+    "description": f"the image as multipart field `{IMAGE_FIELD}`, or as the raw body with an image/* type",
+    "content": {
+        "multipart/form-data": {
+            "schema": {
+                "type": "object",
+                "properties": {IMAGE_FIELD: _BINARY["schema"]},
+                "required": [IMAGE_FIELD],
+            }
+        },
+        "image/*": _BINARY,
+    },
+}
+_ERRORS: dict[int | str, dict[str, Any]] = {
+    status: {"model": DetailResponse, "description": description}
+    for status, description in {
+        400: "empty, corrupt or truncated image; malformed multipart body",
+        408: "request body not received within body_timeout_s",
+        413: "body over max_upload_bytes, image over max_pixels, or npy/json/ply answer over max_output_bytes",
+        415: "not an image in a supported format, or an unsupported Content-Type",
+        422: "a side under 16 px, bad query parameters, format=ply with quantity=uncertainty, or "
+        "quantity=uncertainty from a model without the uncertainty output (exported with --no-flip)",
+        503: "model not ready, or queue full (see Retry-After)",
+        504: "inference took longer than timeout_s",
+    }.items()
+}
+_RESPONSES: dict[int | str, dict[str, Any]] = {
+    200: {
+        "description": "the map: 16-bit PNG (value = quantity x 256), float32 .npy, JSON or a magma preview; "
+        "or a binary little-endian PLY point cloud (format=ply)",
+        "content": {
+            "image/png": _BINARY,
+            "application/x-npy": _BINARY,
+            "application/json": {},
+            PLY_MEDIA_TYPE: _BINARY,
+        },
+    },
+    **_ERRORS,
+}
+
+
+_DESCRIPTION = """\
+The image's disparity in pixels of the input image (`quantity=disparity`), the metric depth
+`depth = focal_px * baseline / disparity` (`quantity=depth`, metres), or the model's uncertainty
+(`quantity=uncertainty`, pixels): |d - flip(d_flip)|, how much the disparity of the image and the un-mirrored
+disparity of its mirror image disagree (the "Post" baseline of Poggi et al., CVPR 2020); only models exported
+with flip have it.
+
+`format=ply`: a binary little-endian PLY point cloud, `element vertex N` with `float x, y, z` (metres, camera
+frame of OpenCV: x right, y down, z forward) and `uchar red, green, blue` (the input pixel). For the pixel in
+column u, row v (integer indices) with disparity d > 0:
+
+    z = fx * baseline / d,   x = (u - cx) * z / fx,   y = (v - cy) * z / fy
+
+`baseline` is the model's training baseline (header `X-MRM-Baseline-M`). Defaults: fx = `focal_px` (itself
+the training focal ratio x width by default), fy = fx, cx = W / 2, cy = H / 2. Pixels with zero disparity or
+z > `max_depth` are left out; `X-MRM-Points` gives the number of points.
+"""
+
+
+@dataclass(frozen=True)
+class _Job:
+    """What one request asks of the slot."""
+
+    request: MapRequest
+    max_pixels: int
+
+
+@dataclass(frozen=True)
+class _Answer:
+    """The encoded answer, the image size and the seconds the model ran."""
+
+    rendered: Rendered
+    height: int
+    width: int
+    inference_s: float
+
+
+def _check_output_size(fmt: OutputFormat, width: int, height: int, max_output_bytes: int) -> None:
+    size = encoded_size(fmt, height, width)
+    if size is not None and size > max_output_bytes:
+        raise OutputTooLargeError(
+            f"format={fmt.value} for a {width}x{height} image is {size} bytes, over "
+            f"max_output_bytes={max_output_bytes}: ask for format=png, or send a smaller image"
+        )
+
+
+def _process(data: bytes, job: _Job, session: DepthSession) -> _Answer:
+    """Decode, infer, encode (blocking; runs in the inference slot)."""
+    image = decode_image(data, max_pixels=job.max_pixels)
+    height, width = image.shape[:2]
+    start = time.perf_counter()
+    disp_px, uncertainty_px = predict_maps(session, image, job.request)
+    inference_s = time.perf_counter() - start
+    rendered = render(image, disp_px, uncertainty_px, job.request, session.info)
+    del image, disp_px, uncertainty_px
+    if height * width >= RELEASE_AFTER_PIXELS:
+        release_freed_memory()
+    return _Answer(rendered, height, width, inference_s)
+
+
+def _response_headers(info: ModelInfo, quantity: Quantity, answer: _Answer) -> dict[str, str]:
+    focal_px, inference_ms = answer.rendered.focal_px, answer.inference_s * 1000
+    height, width = answer.height, answer.width
+    headers = {
+        "X-MRM-Quantity": quantity.value,
+        "X-MRM-Unit": quantity.unit,
+        "X-MRM-PNG-Scale": str(PNG_SCALE),
+        "X-MRM-Focal-Px": f"{focal_px:.6g}",
+        "X-MRM-Baseline-M": f"{info.train_baseline_m:.6g}",
+        "X-MRM-Image-Size": f"{width}x{height}",
+        "X-MRM-Model-Id": info.model_id,
+        "X-MRM-Model-Trained": str(info.trained).lower(),
+        "X-MRM-Inference-Ms": f"{inference_ms:.1f}",
+    }
+    if answer.rendered.points is not None:
+        headers["X-MRM-Points"] = str(answer.rendered.points)
+    if info.warning is not None:
+        headers["X-MRM-Warning"] = info.warning
+    return headers
+
+
+def _optional_px(description: str, *, positive: bool) -> Any:
+    """A finite query parameter in pixels (positive, or within MAX_PRINCIPAL_POINT_PX of 0)."""
+    if positive:
+        return Query(gt=0, le=MAX_FOCAL_PX, allow_inf_nan=False, description=description)
+    bound = MAX_PRINCIPAL_POINT_PX
+    return Query(ge=-bound, le=bound, allow_inf_nan=False, description=description)
+
+
+@router.post(
+    "/v1/depth",
+    summary="Estimate disparity (pixels of the input image), depth (metres), uncertainty (pixels) or a point "
+    "cloud from one image",
+    description=_DESCRIPTION,
+    response_class=Response,
+    responses=_RESPONSES,
+    openapi_extra={"requestBody": _REQUEST_BODY},
+)
+async def estimate_depth(
+    request: Request,
+    session: SessionDep,
+    settings: SettingsDep,
+    limiter: LimiterDep,
+    metrics: MetricsDep,
+    quantity: Annotated[
+        Quantity, Query(description="disparity (px), depth (m) or uncertainty (px)")
+    ] = Quantity.DISPARITY,
+    output_format: Annotated[
+        OutputFormat,
+        Query(alias="format", description="png (x256, 16-bit), npy, json, colormap or ply (point cloud)"),
+    ] = OutputFormat.PNG,
+    focal_px: Annotated[
+        float | None,
+        Query(
+            gt=0,
+            le=MAX_FOCAL_PX,
+            allow_inf_nan=False,
+            description="focal length in pixels for depth; default: training focal ratio x width",
+        ),
+    ] = None,
+    fx: Annotated[
+        float | None, _optional_px("ply: focal length x, px; default focal_px", positive=True)
+    ] = None,
+    fy: Annotated[float | None, _optional_px("ply: focal length y, px; default fx", positive=True)] = None,
+    cx: Annotated[
+        float | None, _optional_px("ply: principal point x, px; default W / 2", positive=False)
+    ] = None,
+    cy: Annotated[
+        float | None, _optional_px("ply: principal point y, px; default H / 2", positive=False)
+    ] = None,
+    max_depth: Annotated[
+        float,
+        Query(gt=0, allow_inf_nan=False, description="ply: points farther than this (metres) are left out"),
+    ] = DEFAULT_MAX_DEPTH_M,
+) -> Response:
+    camera = Camera(focal_px, fx, fy, cx, cy, max_depth)
+    map_request = MapRequest(quantity, output_format, camera)
+    check_request(map_request, session)
+    async with limiter.admit():
+        data = await read_image_bytes(request)
+        width, height = peek_size(data, max_pixels=settings.max_pixels)
+        _check_output_size(output_format, width, height, settings.max_output_bytes)
+        job = _Job(map_request, settings.max_pixels)
+        result = await limiter.run(partial(_process, data, job, session), request.is_disconnected)
+    answer = result.value
+    metrics.inference_latency.observe(answer.inference_s)
+    headers = _response_headers(session.info, quantity, answer)
+    encoded = answer.rendered.encoded
+    return Response(encoded.body, media_type=encoded.media_type, headers=headers)

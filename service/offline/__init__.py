@@ -1,0 +1,1 @@
+"""Offline: `mrm-predict` over files, folders, globs and videos."""

@@ -1,0 +1,345 @@
+"""The Open Inference Protocol (KServe v2 REST) codec: requests to an RGB image, maps to a response body.
+
+HTTP-free and onnxruntime-free, like `service.maps.codec`. The model takes exactly one of two inputs:
+
+- `image`: UINT8 [1, H, W, 3], raw RGB rows (the ONNX model's own input);
+- `image_bytes`: BYTES [1], one encoded JPEG/PNG/WebP/BMP/TIFF file, decoded and checked as /v1 does. In
+  JSON its element is the file in base64 (a JSON string cannot carry arbitrary bytes: the KServe convention);
+  as binary data it is the extension's BYTES layout, a 4-byte little-endian length and the bytes.
+
+Outputs, FP32 [1, H, W] in the input image's pixels: `disparity` (px) and `depth` (m, from `focal_px`). The
+request's `outputs` pick them; without `outputs` the `quantity` parameter does (default disparity). Tensor data
+is JSON (`data`, flat or nested) or the binary tensor data extension: the JSON header is the first
+`Inference-Header-Content-Length` bytes of the body, each binary tensor's bytes follow in order
+(`binary_data_size`), little-endian, row-major. Outputs come back binary when asked (`binary_data` on an
+output, `binary_data_output` on the request). Every input problem raises a `BadRequestError` subclass.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import json
+import struct
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Annotated, Any
+
+import numpy as np
+from pydantic import BaseModel, Field, ValidationError
+
+from service.errors import BadRequestError, ImageTooLargeError, ImageTooSmallError, ServiceError
+from service.maps.codec import MIN_SIDE_PX, decode_image
+from service.maps.quantity import DISPARITY_QUANTITIES, Quantity
+
+MODEL_NAME = "monoresmatch"
+PLATFORM = "onnxruntime_onnx"
+EXTENSIONS = ("binary_tensor_data",)
+IMAGE_INPUT = "image"
+BYTES_INPUT = "image_bytes"
+HEADER_LENGTH = "Inference-Header-Content-Length"
+BINARY_SIZE = "binary_data_size"
+_BYTES_LENGTH = struct.Struct("<I")  # the BYTES element prefix of the binary extension
+
+ParameterValue = str | bool | int | float
+
+
+class UnknownModelError(ServiceError):
+    """The URL names a model or version this server does not serve (404)."""
+
+
+class TensorError(BadRequestError):
+    """An inference request whose tensors, parameters or header cannot be used (400)."""
+
+
+class MetadataTensor(BaseModel):
+    name: str
+    datatype: str
+    shape: list[int]
+
+
+class ServerMetadata(BaseModel):
+    name: str
+    version: str
+    extensions: list[str]
+
+
+class ModelMetadata(BaseModel):
+    name: str
+    versions: list[str]
+    platform: str
+    inputs: list[MetadataTensor]
+    outputs: list[MetadataTensor]
+
+
+class ErrorResponse(BaseModel):
+    error: str
+
+
+class RequestInput(BaseModel):
+    name: str
+    shape: list[Annotated[int, Field(ge=0)]]
+    datatype: str
+    parameters: dict[str, ParameterValue] = {}
+    data: list[Any] | None = None
+
+
+class RequestOutput(BaseModel):
+    name: str
+    parameters: dict[str, ParameterValue] = {}
+
+
+class InferenceRequest(BaseModel):
+    id: str | None = None
+    parameters: dict[str, ParameterValue] = {}
+    inputs: list[RequestInput]
+    outputs: list[RequestOutput] | None = None
+
+
+class ResponseOutput(BaseModel):
+    name: str
+    shape: list[int]
+    datatype: str
+    parameters: dict[str, ParameterValue] = {}
+    data: list[float] | None = None
+
+
+class InferenceResponse(BaseModel):
+    model_name: str
+    model_version: str
+    id: str | None = None
+    parameters: dict[str, ParameterValue] = {}
+    outputs: list[ResponseOutput]
+
+
+INPUTS = (
+    MetadataTensor(name=IMAGE_INPUT, datatype="UINT8", shape=[1, -1, -1, 3]),
+    MetadataTensor(name=BYTES_INPUT, datatype="BYTES", shape=[1]),
+)
+OUTPUTS = tuple(
+    MetadataTensor(name=q.value, datatype="FP32", shape=[1, -1, -1]) for q in DISPARITY_QUANTITIES
+)
+
+
+@dataclass(frozen=True)
+class OutputRequest:
+    """One output to return: which quantity, and whether as binary data."""
+
+    quantity: Quantity
+    binary: bool
+
+
+@dataclass(frozen=True)
+class ParsedRequest:
+    """What an inference request asks for: the (H, W, 3) uint8 RGB image, outputs, focal length, its id."""
+
+    image: np.ndarray
+    outputs: tuple[OutputRequest, ...]
+    focal_px: float | None
+    request_id: str | None
+
+
+def _one_line(exc: ValidationError) -> str:
+    return "; ".join(f"{'.'.join(str(p) for p in e['loc']) or 'body'}: {e['msg']}" for e in exc.errors())
+
+
+def split_body(body: bytes, header_length: str | None) -> tuple[InferenceRequest, bytes]:
+    """The request's JSON header (the whole body, or its first `header_length` bytes) and the binary rest."""
+    if header_length is None:
+        header, rest = body, b""
+    else:
+        try:
+            size = int(header_length)
+        except ValueError:
+            size = -1
+        if not 0 <= size <= len(body):
+            raise TensorError(
+                f"{HEADER_LENGTH}={header_length!r} is not a length within the {len(body)}-byte body"
+            )
+        header, rest = body[:size], body[size:]
+    try:
+        return InferenceRequest.model_validate_json(header), rest
+    except ValidationError as exc:
+        raise TensorError(f"not an inference request: {_one_line(exc)}") from exc
+
+
+def _the_input(inputs: Sequence[RequestInput]) -> RequestInput:
+    names = [tensor.name for tensor in inputs]
+    unknown = sorted(set(names) - {IMAGE_INPUT, BYTES_INPUT})
+    if unknown:
+        raise TensorError(f"unknown input {unknown[0]!r}: the model takes {IMAGE_INPUT!r} or {BYTES_INPUT!r}")
+    if len(names) != 1:
+        found = "none" if not names else " and ".join(repr(name) for name in names)
+        raise TensorError(
+            f"send exactly one input, {IMAGE_INPUT!r} (UINT8 [1,H,W,3]) or {BYTES_INPUT!r} (BYTES [1]); got {found}"
+        )
+    return inputs[0]
+
+
+def _binary_part(tensor: RequestInput, rest: bytes) -> bytes | None:
+    """The tensor's bytes from the binary part of the body (None: it is given as JSON `data`)."""
+    size = tensor.parameters.get(BINARY_SIZE)
+    if size is None:
+        if rest:
+            raise TensorError(f"{len(rest)} bytes follow the JSON header but no input has {BINARY_SIZE}")
+        return None
+    if isinstance(size, bool) or not isinstance(size, int) or size != len(rest):
+        raise TensorError(
+            f"input {tensor.name!r}: {BINARY_SIZE}={size!r} but {len(rest)} binary bytes were sent"
+        )
+    return rest
+
+
+def _check_shape(tensor: RequestInput, datatype: str, expected: str, ok: bool) -> None:
+    if tensor.datatype != datatype:
+        raise TensorError(f"input {tensor.name!r} must be {datatype}, got {tensor.datatype}")
+    if not ok:
+        raise TensorError(f"input {tensor.name!r} must have shape {expected}, got {tensor.shape}")
+
+
+def _raw_image(tensor: RequestInput, raw: bytes | None, max_pixels: int) -> np.ndarray:
+    shape = tensor.shape
+    _check_shape(tensor, "UINT8", "[1, H, W, 3]", len(shape) == 4 and shape[0] == 1 and shape[3] == 3)
+    height, width = shape[1], shape[2]
+    if height * width > max_pixels:
+        raise ImageTooLargeError(
+            f"image of {width}x{height} = {height * width} pixels exceeds max_pixels={max_pixels}"
+        )
+    if min(height, width) < MIN_SIDE_PX:
+        raise ImageTooSmallError(f"image of {width}x{height}: each side must be at least {MIN_SIDE_PX} px")
+    count = height * width * 3
+    if raw is not None:
+        if len(raw) != count:
+            raise TensorError(f"input {tensor.name!r} of shape {shape} needs {count} bytes, got {len(raw)}")
+        return np.frombuffer(raw, dtype=np.uint8).reshape(height, width, 3)
+    return _json_uint8(tensor, count).reshape(height, width, 3)
+
+
+def _json_uint8(tensor: RequestInput, count: int) -> np.ndarray:
+    if tensor.data is None:
+        raise TensorError(f"input {tensor.name!r} has neither data nor {BINARY_SIZE}")
+    try:
+        values = np.asarray(tensor.data)
+    except ValueError as exc:  # ragged nesting
+        raise TensorError(f"input {tensor.name!r}: data is not a regular array ({exc})") from exc
+    if values.size != count:
+        raise TensorError(
+            f"input {tensor.name!r} of shape {tensor.shape} needs {count} values, got {values.size}"
+        )
+    if values.dtype.kind not in "iu" or values.min() < 0 or values.max() > 255:
+        raise TensorError(f"input {tensor.name!r}: data must be integers in 0..255 (UINT8)")
+    return values.astype(np.uint8).reshape(-1)
+
+
+def _encoded_image(tensor: RequestInput, raw: bytes | None) -> bytes:
+    _check_shape(tensor, "BYTES", "[1]", tensor.shape == [1])
+    if raw is not None:
+        if (
+            len(raw) < _BYTES_LENGTH.size
+            or _BYTES_LENGTH.unpack_from(raw)[0] != len(raw) - _BYTES_LENGTH.size
+        ):
+            raise TensorError(f"input {tensor.name!r}: binary data is not one length-prefixed BYTES element")
+        return raw[_BYTES_LENGTH.size :]
+    data = tensor.data
+    while isinstance(data, list) and len(data) == 1 and isinstance(data[0], list):
+        data = data[0]  # [["..."]]: the nested form of a [1] tensor
+    if not isinstance(data, list) or len(data) != 1 or not isinstance(data[0], str):
+        raise TensorError(f"input {tensor.name!r}: data must be one base64 string")
+    try:
+        return base64.b64decode(data[0], validate=True)
+    except binascii.Error as exc:
+        raise TensorError(f"input {tensor.name!r}: data is not base64 ({exc})") from exc
+
+
+def _quantity(parameters: dict[str, ParameterValue]) -> Quantity:
+    value = parameters.get("quantity", Quantity.DISPARITY.value)
+    if isinstance(value, str) and value in {q.value for q in DISPARITY_QUANTITIES}:
+        return Quantity(value)
+    choices = ", ".join(q.value for q in DISPARITY_QUANTITIES)
+    raise TensorError(f"parameter quantity={value!r} is not one of {choices}")
+
+
+def _focal_px(parameters: dict[str, ParameterValue]) -> float | None:
+    value = parameters.get("focal_px")
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < float("inf"):
+        raise TensorError(f"parameter focal_px={value!r} must be a positive number (pixels)")
+    return float(value)
+
+
+def _outputs(request: InferenceRequest) -> tuple[OutputRequest, ...]:
+    default_binary = request.parameters.get("binary_data_output", False) is True
+    if not request.outputs:
+        return (OutputRequest(_quantity(request.parameters), default_binary),)
+    chosen = []
+    for output in request.outputs:
+        if output.name not in {q.value for q in DISPARITY_QUANTITIES}:
+            names = ", ".join(repr(q.value) for q in DISPARITY_QUANTITIES)
+            raise TensorError(f"unknown output {output.name!r}: the model gives {names}")
+        chosen.append(
+            OutputRequest(Quantity(output.name), output.parameters.get("binary_data", default_binary) is True)
+        )
+    return tuple(chosen)
+
+
+def parse_request(body: bytes, header_length: str | None, *, max_pixels: int) -> ParsedRequest:
+    """Parse and check an inference request body and decode its image (blocking: run it off the event loop).
+
+    Raises TensorError for a malformed request, ImageTooLargeError / ImageTooSmallError for an image over
+    `max_pixels` or with a side under 16 px, and the `decode_image` errors for an unusable encoded file.
+    """
+    request, rest = split_body(body, header_length)
+    tensor = _the_input(request.inputs)
+    raw = _binary_part(tensor, rest)
+    outputs = _outputs(request)
+    focal_px = _focal_px(request.parameters)
+    if tensor.name == IMAGE_INPUT:
+        image = _raw_image(tensor, raw, max_pixels)
+    else:
+        image = decode_image(_encoded_image(tensor, raw), max_pixels=max_pixels)
+    return ParsedRequest(image, outputs, focal_px, request.id)
+
+
+@dataclass(frozen=True)
+class EncodedResponse:
+    """An inference response body, its media type, and the extension header when it holds binary data."""
+
+    body: bytes
+    media_type: str
+    headers: dict[str, str]
+
+
+def encode_response(
+    maps: Sequence[tuple[OutputRequest, np.ndarray]],
+    *,
+    model_version: str,
+    request_id: str | None,
+    parameters: dict[str, ParameterValue],
+) -> EncodedResponse:
+    """The response to one request: each (output, (H, W) float32 map) as JSON data or binary data, in order."""
+    outputs: list[dict[str, Any]] = []
+    binary: list[bytes] = []
+    for output, values in maps:
+        tensor: dict[str, Any] = {
+            "name": output.quantity.value,
+            "datatype": "FP32",
+            "shape": [1, *values.shape],
+            "parameters": {"unit": output.quantity.unit},
+        }
+        if output.binary:
+            binary.append(np.ascontiguousarray(values, dtype="<f4").tobytes())
+            tensor["parameters"][BINARY_SIZE] = len(binary[-1])
+        else:
+            tensor["data"] = np.asarray(values, dtype=np.float32).ravel().tolist()
+        outputs.append(tensor)
+    document: dict[str, Any] = {"model_name": MODEL_NAME, "model_version": model_version}
+    if request_id is not None:
+        document["id"] = request_id
+    document.update(parameters=parameters, outputs=outputs)
+    header = json.dumps(document).encode("utf-8")
+    if not binary:
+        return EncodedResponse(header, "application/json", {})
+    return EncodedResponse(
+        b"".join([header, *binary]), "application/octet-stream", {HEADER_LENGTH: str(len(header))}
+    )
