@@ -6,8 +6,10 @@ forward(image (N, H, W, 3) uint8 RGB, any N/H/W) -> disparity (N, H, W) float32,
 2. resize to the network size (net_h, net_w) with `resize_weights` (per axis: nearest, as the reference, unless the
    axis shrinks by more than `NEAREST_MAX_SHRINK`, then an antialiased bilinear (triangle) filter);
 3. the network on [image, fliplr(image)] as one batch of 2N (or on the image alone when `flip=False`);
-4. `refined[0]` blended with monodepth's ramp masks (`model.postprocess.FlipBlend`, spec §5);
-5. bilinear back to (H, W) with half-pixel centres (cv2 INTER_LINEAR) and x W / net_w (spec §7).
+4. `refined[0]` blended with monodepth's ramp masks (`model.postprocess.FlipBlend`,
+   docs/network.md#flip-post-processing);
+5. bilinear back to (H, W) with half-pixel centres (cv2 INTER_LINEAR) and x W / net_w
+   (docs/network.md#output-resize).
 
 With `uncertainty=True` (flip only) forward returns (disparity, uncertainty), the second (N, H, W) float32 also
 in pixels of the input image: |d - fliplr(d_flip)|, where d is `refined[0]` of the image and d_flip that of its

@@ -1,8 +1,8 @@
 """Disparity PNG and stereo image file I/O (torch-free).
 
-Disparity files follow the KITTI / monoResMatch convention (spec §4): a 16-bit grayscale PNG whose value
-is ``round(disp_px · 256)``, with 0 = invalid; the map is stored at the resolution of the image it
-belongs to (any rescaling is the data loader's business).
+Disparity files follow the KITTI / monoResMatch convention (docs/network.md#proxy-labels): a 16-bit grayscale
+PNG whose value is ``round(disp_px · 256)``, with 0 = invalid; the map is stored at the resolution of the
+image it belongs to (any rescaling is the data loader's business).
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
-"""Stage 2: initial disparity estimator ("Disparity_Estimation", spec §1b).
+"""Stage 2: initial disparity estimator (docs/network.md#initial-disparity-estimator).
 
-A DispNet-style encoder-decoder on F^2 (no correlation). Contract: `StemFeatures` ->
-7 maps `disp_px[s]` of shape (B, 2, H/2^s, W/2^s), s = 0..6; channel 0 = left disparity d_L,
-channel 1 = right disparity d_R, both in pixels at that scale (px@s), ReLU-ed (no sigmoid).
+The reference's "Disparity_Estimation": a DispNet-style encoder-decoder on F^2 (no correlation).
+Contract: `StemFeatures` -> 7 maps `disp_px[s]` of shape (B, 2, H/2^s, W/2^s), s = 0..6; channel 0 = left
+disparity d_L, channel 1 = right disparity d_R, both in pixels at that scale (px@s), ReLU-ed (no sigmoid).
 """
 
 from __future__ import annotations
@@ -57,7 +57,8 @@ class InitialDisparityEstimator(nn.Module):
         for name, *_ in _ENCODER:
             x = getattr(self, name)(x)
             skips[name] = x
-        # Skip connections: conv5_1 / conv4_1 / conv3_1, then the stem's F^2, F^1, F^0 (spec §1b).
+        # Skip connections: conv5_1 / conv4_1 / conv3_1, then the stem's F^2, F^1, F^0
+        # (docs/network.md#initial-disparity-estimator).
         skip_for = {
             5: skips["conv5_1"],
             4: skips["conv4_1"],

@@ -1,4 +1,4 @@
-"""Shared layers that reproduce the reference TensorFlow ops exactly (spec §0).
+"""Shared layers that reproduce the reference TensorFlow ops exactly (docs/network.md#shared-layers).
 
 - `ConvReLU`: `tf.nn.conv2d(padding='SAME')` + bias + ReLU, also of the parts of a channel concat. TF 'SAME'
   pads asymmetrically for stride 2 (k=7 -> (2, 3), k=5 -> (1, 2), k=3 -> (0, 1)), so there the padding is an
@@ -126,13 +126,13 @@ def _sample_horizontal(img: Tensor, offset_px: Tensor) -> Tensor:
     x = j + offset is outside [0, W-1) (x = W-1 included) and in the last row (there both y corners clamp to
     H-1 and the y weight is 0). Inside, (1 - f) * img[x0] + f * img[x0 + 1] with x0 = floor(x), f = x - x0.
 
-    Deliberate deviation (README): the reference forms x = j + offset as one float and takes floor/fraction
-    of it; here the column is integer arithmetic, x0 = j + floor(offset) and f = offset - floor(offset).
-    That is the exact result the float32 sum rounds (by up to half a float32 ulp, ~6e-5 px at x ~ 1279)
-    and, above all, keeps the indices exact when a runtime computes floats in bf16 (OpenVINO's bf16
-    inference precision, CUDA autocast): bf16 cannot hold column indices > 256. Each output pixel reads
-    its two corners as whole channel vectors from a channels-last view (a row gather each).
-    A NaN offset gives a NaN output (so training sees a non-finite loss), never an out-of-range index.
+    Deliberate deviation (docs/deviations.md#warp-column-arithmetic): the reference forms x = j + offset as
+    one float and takes floor/fraction of it; here the column is integer arithmetic, x0 = j + floor(offset)
+    and f = offset - floor(offset). That is the exact result the float32 sum rounds (by up to half a float32
+    ulp, ~6e-5 px at x ~ 1279) and, above all, keeps the indices exact when a runtime computes floats in bf16
+    (OpenVINO's bf16 inference precision, CUDA autocast): bf16 cannot hold column indices > 256. Each output
+    pixel reads its two corners as whole channel vectors from a channels-last view (a row gather each). A NaN
+    offset gives a NaN output (so training sees a non-finite loss), never an out-of-range index.
     """
     batch, channels, height, width = img.shape
     offset = offset_px.float()

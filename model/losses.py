@@ -1,4 +1,5 @@
-"""Training losses of monoResMatch (spec §3; MRM `losses.py` and `model.py::build_losses`).
+"""Training losses of monoResMatch (paper §3.4, docs/network.md#losses; MRM `losses.py` and
+`model.py::build_losses`).
 
 Every term is computed at full input (patch) resolution: the per-scale disparities (px@s) are multiplied by
 2^s and upsampled with TF1's legacy bilinear resize (`upsample_disparity`), then compared with the full-res

@@ -1,7 +1,8 @@
 """Nearest-neighbour resize as TF1's legacy resize and torch's 'nearest' compute it (torch-free).
 
-Why one implementation: the training loader (spec §6) and the evaluation's input resize (spec §7) must
-pick the same source pixels as the reference, and as the exported graph, to the last index.
+Why one implementation: the training loader (docs/network.md#training-recipe) and the evaluation's input
+resize (docs/network.md#output-resize) must pick the same source pixels as the reference, and as the exported
+graph, to the last index.
 """
 
 from __future__ import annotations

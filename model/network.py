@@ -1,4 +1,4 @@
-"""The monoResMatch network: stem -> initial disparity estimator -> refinement (spec §1).
+"""The monoResMatch network: stem -> initial disparity estimator -> refinement (docs/network.md#overview).
 
 `build_model(config)` assembles the three stages (RAFT-style: stages are built separately and injected).
 The forward takes the left image (B, 3, H, W) in [0, 1], H and W multiples of 64, and returns a
@@ -17,7 +17,7 @@ from model.refinement import DisparityRefinement
 from model.sizes import SIZE_MULTIPLE
 from model.stem import FeatureExtractor
 
-#: Exact parameter count of the reference network (spec §2).
+#: Exact parameter count of the reference network (docs/network.md#parameter-count).
 REFERENCE_PARAMETER_COUNT = 42_585_857
 
 

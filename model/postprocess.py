@@ -1,4 +1,4 @@
-"""The exported graph's post-processing, in torch (spec §5 and §7).
+"""The exported graph's post-processing, in torch (docs/network.md#flip-post-processing and #output-resize).
 
 - `FlipBlend`: monodepth's `post_process_disparity` (MRM `ops.py`), batched: the disparity of an image and the
   un-mirrored disparity of its mirror image are blended with the 5 % ramp masks (left border from the mirrored

@@ -1,4 +1,4 @@
-"""Stage 3: disparity refinement ("Disparity_Refinement", spec §1c).
+"""Stage 3: disparity refinement ("Disparity_Refinement", docs/network.md#disparity-refinement).
 
 Contract: `StemFeatures` and the initial disparities (disp0, disp1, disp2, px@s, 2 channels L/R) ->
 (r_res0, r_res1, r_res2), refined *left* disparities (B, 1, H/2^s, W/2^s) in px@s.

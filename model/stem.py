@@ -1,4 +1,4 @@
-"""Stage 1: multi-scale shared feature extractor ("Stem_Block", spec §1a).
+"""Stage 1: multi-scale shared feature extractor ("Stem_Block", docs/network.md#feature-extractor-stem).
 
 Contract: image (B, 3, H, W) in [0, 1], H and W multiples of 64 ->
 `StemFeatures(f0=(B, 32, H, W), f1=(B, 64, H/2, W/2), f2=(B, 128, H/4, W/4))`.

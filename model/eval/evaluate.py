@@ -1,8 +1,8 @@
 """`mrm-evaluate`: depth metrics (and KITTI D1-all) of a model or of saved predictions on KITTI.
 
-The protocol is the reference's (MRM `utils/evaluate_kitti.py`, spec §5): disparity in pixels at the original
-resolution -> depth = baseline·focal/disparity -> clamp to [1e-3, 80] m -> score the GT pixels -> average the
-per-image metrics. Datasets (all paths relative to `--data-root`):
+The protocol is the reference's (MRM `utils/evaluate_kitti.py`, docs/network.md#evaluation-protocol):
+disparity in pixels at the original resolution -> depth = baseline·focal/disparity -> clamp to [1e-3, 80] m ->
+score the GT pixels -> average the per-image metrics. Datasets (all paths relative to `--data-root`):
 
 - `eigen`: KITTI raw + the 697-line `eigen_test_files.txt` (default: `<data-root>/eigen_test_files.txt`);
   GT from the Velodyne scans via monodepth's `generate_depth_map`; Garg crop; focal and baseline from
@@ -342,8 +342,8 @@ def read_rgb(path: Path) -> np.ndarray:
 
 
 def disparity_to_original(disp_net_px: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """cv2 bilinear resize of a network-resolution disparity to (H, W) times W / net_width (spec §5), so the
-    result is in pixels of the original image."""
+    """cv2 bilinear resize of a network-resolution disparity to (H, W) times W / net_width
+    (docs/network.md#output-resize), so the result is in pixels of the original image."""
     import cv2
 
     height, width = shape
@@ -367,8 +367,9 @@ def _checkpoint_frame_size(path: Path) -> tuple[int, int] | None:
 
 
 class TorchPredictor:
-    """Runs a `.pt` checkpoint as the reference's test path does (spec §7): nearest resize to the network
-    size, refined[0], optional flip post-processing at network resolution, bilinear resize back."""
+    """Runs a `.pt` checkpoint as the reference's test path does (docs/network.md#output-resize): nearest
+    resize to the network size, refined[0], optional flip post-processing at network resolution, bilinear
+    resize back."""
 
     def __init__(self, path: Path, device: str, post_process: bool, net_size: tuple[int, int] | None) -> None:
         try:
@@ -389,7 +390,8 @@ class TorchPredictor:
             raise CliError(str(exc)) from exc
         self.net_size = _check_net_size(net_size)
         self.device = torch.device(device)
-        # The exported graph's flip blend (spec §5), so a .pt and its .onnx are post-processed alike.
+        # The exported graph's flip blend (docs/network.md#flip-post-processing), so a .pt and its .onnx are
+        # post-processed alike.
         self.flip_blend = FlipBlend(self.net_size[1]).to(self.device) if post_process else None
         self._torch = torch
         log.info("model %s on %s, network input %dx%d", path, device, self.net_size[0], self.net_size[1])
@@ -412,7 +414,8 @@ class TorchPredictor:
 class OnnxPredictor:
     """Runs an exported `.onnx` graph: input `image` uint8 (N, H, W, 3) RGB, output `disparity` float32
     (N, H, W) in pixels of the input image, post-processing inside the graph. A graph with a static input size
-    other than the image's is fed a nearest-resized image and its output is resized back (spec §7)."""
+    other than the image's is fed a nearest-resized image and its output is resized back
+    (docs/network.md#output-resize)."""
 
     def __init__(self, path: Path, device: str) -> None:
         try:

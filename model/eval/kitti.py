@@ -5,7 +5,7 @@ Two layouts are supported:
 - **KITTI raw** (the Eigen split): per-date `calib_cam_to_cam.txt` / `calib_velo_to_cam.txt`, Velodyne scans
   under `<date>/<drive>/velodyne_points/data/<frame>.bin`. The ground truth is monodepth's
   `generate_depth_map` (MD `utils/evaluation_utils.py`), replicated with its quirks so that the numbers match
-  the published ones (spec §5).
+  the published ones (docs/network.md#evaluation-protocol).
 - **KITTI object** (`training/{image_2,velodyne,calib}`): one calib file per frame with `P0..P3`, `R0_rect`,
   `Tr_velo_to_cam`. The ground truth is the plain projection described in `tests/data/README.md`.
 
@@ -98,7 +98,8 @@ def _sub2ind_monodepth(width: int, rows: np.ndarray, cols: np.ndarray) -> np.nda
     """monodepth's `sub2ind`, kept wrong on purpose: `row*(n-1) + col - 1`.
 
     It maps the last column of row r and the first column of row r+1 to the same index, so those two pixels
-    count as "duplicates" below. Replicated because it changes the published Eigen numbers (spec §5).
+    count as "duplicates" below. Replicated because it changes the published Eigen numbers
+    (docs/network.md#evaluation-protocol).
     """
     return rows * (width - 1) + cols - 1
 

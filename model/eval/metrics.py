@@ -1,9 +1,10 @@
 """Depth and disparity metrics of the monodepth / monoResMatch evaluation (torch-free, numpy only).
 
-Follows MRM `utils/evaluate_kitti.py` + `evaluation_utils.py` (spec §5): depth = baseline·focal/disparity,
-the prediction is clamped to [min_depth, max_depth] over the whole map *before* the GT mask is applied, the
-mask is (min_depth < gt < max_depth) ∧ Garg crop, errors are computed per image on the masked pixels and then
-averaged over the images. There is no median scaling (the output is metric through the stereo baseline).
+Follows MRM `utils/evaluate_kitti.py` + `evaluation_utils.py` (docs/network.md#evaluation-protocol): depth =
+baseline·focal/disparity, the prediction is clamped to [min_depth, max_depth] over the whole map *before* the
+GT mask is applied, the mask is (min_depth < gt < max_depth) ∧ Garg crop, errors are computed per image on the
+masked pixels and then averaged over the images. There is no median scaling (the output is metric through the
+stereo baseline).
 
 All metrics are fractions (monodepth prints D1-all in percent; here it is a fraction like the others).
 """

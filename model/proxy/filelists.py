@@ -1,4 +1,5 @@
-"""Stereo file lists: the 2-column image list and the 4-column training list (spec §4), torch-free.
+"""Stereo file lists: the 2-column image list and the 4-column training list (docs/network.md#proxy-labels),
+torch-free.
 
 - Image list (input of ``mrm-proxy``): one pair per line, ``LEFT RIGHT``, paths relative to an image root,
   e.g. KITTI's ``2011_09_26/.../image_02/data/0000000116.jpg 2011_09_26/.../image_03/data/0000000116.jpg``.

@@ -1,4 +1,5 @@
-"""`mrm-import-tf`: turn one of the authors' TensorFlow checkpoints into a checkpoint of ours (spec §8).
+"""`mrm-import-tf`: turn one of the authors' TensorFlow checkpoints into a checkpoint of ours
+(docs/training.md#authors-checkpoints-mrm-import-tf).
 
 The reference (`main.py`) saves TF1 checkpoints `model-<step>`: a `.index` + `.data-*` pair (the `.meta`
 graph is not needed) and a text file `checkpoint` naming the latest one. A training checkpoint holds 332
@@ -42,8 +43,9 @@ TF_INSTALL_HINT = "pip install 'monoresmatch[tf-import]'"
 OPTIMIZER_SLOT_SUFFIXES = ("/Adam", "/Adam_1")
 #: Root-level scalars that are not model weights: Adam's power accumulators and a global step.
 NON_MODEL_SCALARS = frozenset({"beta1_power", "beta2_power", "global_step", "Variable"})
-#: Frame (height, width) the network sees per training dataset (spec §6; as `model.train.config.DATASET_DEFAULTS`).
-#: All eight released models end on KITTI, and the reference tests them at `DEFAULT_NET_SIZE` (spec §7).
+#: Frame (height, width) the network sees per training dataset (docs/network.md#training-recipe; as
+#: `model.train.config.DATASET_DEFAULTS`). All eight released models end on KITTI, and the reference tests
+#: them at `DEFAULT_NET_SIZE` (docs/network.md#output-resize).
 FRAME_HW = {"kitti": DEFAULT_NET_SIZE, "cityscapes": (512, 1024)}
 _SHARD_SUFFIX = re.compile(r"\.(index|meta|data-\d+-of-\d+)$")
 _LISTED = 10  # names listed per kind of problem in an error message

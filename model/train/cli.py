@@ -1,4 +1,4 @@
-"""`mrm-train`: train monoResMatch with SGM (or LiDAR) proxy labels (spec §6).
+"""`mrm-train`: train monoResMatch with SGM (or LiDAR) proxy labels (docs/network.md#training-recipe).
 
     mrm-train --filenames LIST --data-root DIR --proxy-root DIR --output-dir RUN [options]
     mrm-train --resume RUN                              # continue exactly where it stopped
@@ -43,7 +43,7 @@ def _int_list(text: str) -> tuple[int, ...]:
 def build_parser() -> OneLineArgumentParser:
     parser = OneLineArgumentParser(
         prog=PROG,
-        description="Train monoResMatch on stereo pairs with proxy disparities (spec §6). Defaults are the "
+        description="Train monoResMatch on stereo pairs with proxy disparities (paper §5.2). Defaults are the "
         "paper's for the chosen --dataset; --resume continues a run exactly.",
     )
     data = parser.add_argument_group("data")

@@ -1,4 +1,5 @@
-"""What defines a training run: the frozen `TrainConfig` and the paper's defaults per dataset (spec §6).
+"""What defines a training run: the frozen `TrainConfig` and the paper's defaults per dataset
+(docs/network.md#training-recipe).
 
 The recipe is the paper's: Adam (TF defaults beta1 0.9, beta2 0.999, eps 1e-8), lr 1e-4 halved after the
 listed steps, batch 6, 640x192 crops of the 1280x384 frame for KITTI (300k steps, halved at 180k and 240k),

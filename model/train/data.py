@@ -1,4 +1,5 @@
-"""Training data: stereo pairs with SGM (or LiDAR) proxy disparities (spec §4 and §6; MRM `dataloader.py`).
+"""Training data: stereo pairs with SGM (or LiDAR) proxy disparities (docs/network.md#proxy-labels,
+#training-recipe; MRM `dataloader.py`).
 
 A list file has one sample per line, four space-separated columns: left image, right image, left proxy,
 right proxy. The images are relative to `data_root`, the proxies to `proxy_root` (joined as paths; the

@@ -1,4 +1,5 @@
-"""The training loop of `mrm-train` around one `train_step` (spec §6; MRM `main.py::train`).
+"""The training loop of `mrm-train` around one `train_step` (docs/network.md#training-recipe; MRM
+`main.py::train`).
 
 Step numbering: row `step` = n of `log.csv` is the n-th update (TF's 0-based step n - 1), and a checkpoint
 of step n holds the state after n updates. The learning rate of the update with 0-based index i is

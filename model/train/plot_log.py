@@ -1,7 +1,8 @@
 """Plot a training `log.csv` (written by `mrm-train`) as a PNG: `python -m model.train.plot_log LOG.csv OUT.png`.
 
 Top: the total loss per step (and a running mean when there are enough steps), log scale. Bottom: the six
-loss terms, each summed over its scales, unweighted (spec §3), with the learning rate on a second axis.
+loss terms, each summed over its scales, unweighted (docs/network.md#loss-weights), with the learning rate on
+a second axis.
 """
 
 from __future__ import annotations

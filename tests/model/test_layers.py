@@ -1,4 +1,5 @@
-"""Shared layers against explicit or numpy re-implementations of the reference TF ops (spec §0)."""
+"""Shared layers against explicit or numpy re-implementations of the reference TF ops
+(docs/network.md#shared-layers)."""
 
 from __future__ import annotations
 
@@ -19,7 +20,8 @@ from model.layers import (
     warp_right,
 )
 
-# (kernel, stride) -> (before, after) padding of TF 'SAME' on even input sizes (spec §0).
+# (kernel, stride) -> (before, after) padding of TF 'SAME' on even input sizes
+# (docs/network.md#tf-same-padding).
 SPEC_SAME_PADDING = {(7, 2): (2, 3), (5, 2): (1, 2), (3, 2): (0, 1), (3, 1): (1, 1), (1, 1): (0, 0)}
 
 

@@ -1,4 +1,5 @@
-"""Losses (spec §3) against independent numpy computations, plus the combining module on a real network."""
+"""Losses (docs/network.md#losses) against independent numpy computations, plus the combining module on a real
+network."""
 
 from __future__ import annotations
 
@@ -81,7 +82,8 @@ def np_total_terms(
     proxy_right,
     cfg: LossConfig,
 ) -> dict[str, float]:
-    """The whole of spec §3 in numpy: x 2^s, legacy resize, reference warps, the three losses."""
+    """The whole of docs/network.md#losses in numpy: x 2^s, legacy resize, reference warps, the three
+    losses."""
     height, width = left.shape[-2:]
     terms = dict.fromkeys(LOSS_TERMS, 0.0)
     for s in range(cfg.scales_initial):

@@ -1,4 +1,5 @@
-"""The assembled network: parameter counts (spec §2), shapes, size check, init statistics, ONNX export.
+"""The assembled network: parameter counts (docs/network.md#parameter-count), shapes, size check, init
+statistics, ONNX export.
 
 Shape and count tests build the network on the meta device (no weights, no compute), so they are instant at
 any resolution; the init and export tests share one real network.

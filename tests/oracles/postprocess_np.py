@@ -1,7 +1,8 @@
 """Flip post-processing of test-time disparities, numpy reference (torch-free).
 
-A faithful copy of `post_process_disparity` in MRM `ops.py` / MD `monodepth_main.py` (spec §5). The exported
-ONNX graph does the same in-graph; it is tested against this function.
+A faithful copy of `post_process_disparity` in MRM `ops.py` / MD `monodepth_main.py`
+(docs/network.md#flip-post-processing). The exported ONNX graph does the same in-graph; it is tested against
+this function.
 """
 
 from __future__ import annotations

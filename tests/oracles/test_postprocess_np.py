@@ -1,4 +1,5 @@
-"""Flip post-processing (numpy reference of spec §5) against hand-computed values."""
+"""Flip post-processing (numpy reference of docs/network.md#flip-post-processing) against hand-computed
+values."""
 
 from __future__ import annotations
 

@@ -367,7 +367,8 @@ class TfNetwork:
 
     def sample(self, img: Any, x_src: Any) -> Any:
         """Bilinear sampling of img [B,H,W,C] at (x_src [B,H,W], y = row): corners floor(x), floor(x)+1 (and
-        the same in y) clamped to the image, weights from the clamped corners (spec §0)."""
+        the same in y) clamped to the image, weights from the clamped corners
+        (docs/network.md#bilinear-sampler)."""
         tf = self.tf
         batch, height, width, _ = img.shape
         y_src = tf.broadcast_to(tf.range(height, dtype=tf.float32)[None, :, None], x_src.shape)

@@ -1,4 +1,5 @@
-"""Shared pieces of the `mrm-train` tests: the real KITTI 2015 pair with OpenCV SGBM proxies (spec §6)."""
+"""Shared pieces of the `mrm-train` tests: the real KITTI 2015 pair with OpenCV SGBM proxies
+(docs/network.md#training-recipe)."""
 
 from __future__ import annotations
 

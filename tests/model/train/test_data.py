@@ -1,4 +1,5 @@
-"""Training data (spec §4, §6) on the real KITTI 2015 pair, against hand-computed indices and PIL decoding.
+"""Training data (docs/network.md#proxy-labels, #training-recipe) on the real KITTI 2015 pair, against
+hand-computed indices and PIL decoding.
 
 The GT disparity `disp_occ_0` is a real 16-bit PNG in the proxy format, so it serves as the left proxy.
 """
@@ -65,7 +66,7 @@ def test_kitti_frame_is_nearest_resize_and_proxy_in_frame_pixels(originals: dict
         np.testing.assert_array_equal(frame.right[y, x], originals["right"][y0, x0] * np.float32(1 / 255))
         expected_px = originals["gt"][y0, x0] / 256.0 * 1280 / 1242  # px of the 1280-wide frame
         np.testing.assert_allclose(frame.proxy_left[y, x], expected_px, rtol=1e-6)
-    # the whole frame against torch's nearest resize (= TF1's, spec §6)
+    # the whole frame against torch's nearest resize (= TF1's, docs/network.md#legacy-resizes)
     ref = F.interpolate(torch.from_numpy(originals["gt"].astype(np.float32))[None, None], (384, 1280))[0, 0]
     np.testing.assert_allclose(frame.proxy_left, ref.numpy() / 256 * 1280 / 1242, rtol=1e-6)
     valid = originals["gt"] > 0

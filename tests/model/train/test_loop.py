@@ -1,4 +1,5 @@
-"""`mrm-train`'s loop on the real KITTI 2015 pair with OpenCV SGBM proxies (spec §6), on CPU at a small crop.
+"""`mrm-train`'s loop on the real KITTI 2015 pair with OpenCV SGBM proxies (docs/network.md#training-recipe),
+on CPU at a small crop.
 
 The slow tests train the full network for a few dozen steps: the loss falls, `--resume` continues exactly
 (same losses as an uninterrupted run, every step once in log.csv), a diverging or non-finite run stops with
@@ -98,7 +99,7 @@ def test_loss_falls_and_run_outputs(trained_run: Path) -> None:
     assert [int(r["step"]) for r in rows] == list(range(1, STEPS + 1))
     first, last = np.mean([r["loss"] for r in rows[:5]]), np.mean([r["loss"] for r in rows[-5:]])
     assert last < 0.8 * first, (first, last)
-    for row in rows:  # the total is the weighted sum of the logged terms (spec §3)
+    for row in rows:  # the total is the weighted sum of the logged terms (docs/network.md#loss-weights)
         terms = row["proxy"] + row["proxy_refined"] + row["image"] + row["image_refined"]
         assert row["loss"] == pytest.approx(
             terms + 0.1 * (row["smoothness"] + row["smoothness_refined"]), rel=1e-5
