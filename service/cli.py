@@ -30,6 +30,7 @@ _FLAGS: dict[str, tuple[str, type, str]] = {
     "--model": ("model_path", Path, "ONNX model (MRM_MODEL_PATH; default /models/monoresmatch.onnx)"),
     "--host": ("host", str, "bind address (MRM_HOST; default 127.0.0.1)"),
     "--port": ("port", int, "bind port (MRM_PORT; default 8000)"),
+    "--grpc-port": ("grpc_port", int, "Open Inference Protocol gRPC port, 0 = none (MRM_GRPC_PORT; 0)"),
     "--threads": ("threads", int, "onnxruntime threads, 0 = all available cores (MRM_THREADS)"),
     "--max-upload-bytes": ("max_upload_bytes", int, "largest request body (MRM_MAX_UPLOAD_BYTES; 20 MiB)"),
     "--max-pixels": ("max_pixels", int, "largest image, width x height (MRM_MAX_PIXELS; 12000000)"),

@@ -31,6 +31,14 @@ class Settings(BaseSettings):
     )
     host: Annotated[str, Field(description="bind address (the Docker image sets 0.0.0.0)")] = "127.0.0.1"
     port: Annotated[int, Field(ge=0, le=65535, description="bind port")] = 8000
+    grpc_port: Annotated[
+        int,
+        Field(
+            ge=0,
+            le=65535,
+            description="Open Inference Protocol gRPC port on `host`, in the same process; 0 = no gRPC",
+        ),
+    ] = 0
     threads: Annotated[int, Field(ge=0, description="onnxruntime threads; 0 = the cores available")] = 0
     provider: Annotated[
         Provider,

@@ -42,7 +42,14 @@ class Timed(Generic[T]):
 class InferenceLimiter:
     """Admission control and off-loop execution for blocking inference calls (use from one event loop)."""
 
-    def __init__(self, max_concurrency: int, queue_size: int, timeout_s: float) -> None:
+    def __init__(
+        self,
+        max_concurrency: int,
+        queue_size: int,
+        timeout_s: float,
+        observe_wait: Callable[[float], None] | None = None,
+    ) -> None:
+        """`observe_wait(seconds)`, when given, is told each slot wait (`Timed.wait_s`), for metrics."""
         if max_concurrency < 1 or queue_size < 0 or timeout_s <= 0:
             raise ValueError(f"bad limits: {max_concurrency=} {queue_size=} {timeout_s=}")
         self.max_concurrency = max_concurrency
@@ -54,6 +61,7 @@ class InferenceLimiter:
         self._running = 0  # worker threads busy (including runs whose request already timed out)
         self._mean_run_s = 0.0
         self._first_estimate_s = DEFAULT_RUN_S
+        self._observe_wait = observe_wait
 
     @property
     def running(self) -> int:
@@ -111,6 +119,8 @@ class InferenceLimiter:
         except asyncio.TimeoutError as exc:
             raise InferenceTimeoutError(f"no inference slot free within timeout_s={self.timeout_s}") from exc
         wait_s = loop.time() - start
+        if self._observe_wait is not None:
+            self._observe_wait(wait_s)
         try:
             if client_gone is not None and await client_gone():
                 raise ClientDisconnectedError("client disconnected while queued: not run")

@@ -1,7 +1,9 @@
 """The app factory: `create_app(settings) -> FastAPI`.
 
 The model loads and warms up in the background once the server is up, so `/healthz` answers at once and
-`/readyz` says 503 with the reason (loading, or why loading failed) until the session is ready.
+`/readyz` says 503 with the reason (loading, or why loading failed) until the session is ready. With
+`grpc_port` set, the lifespan also serves the Open Inference Protocol over gRPC (`service.grpc.server`) on the
+same state: one session, one limiter, one set of metrics for both transports.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from fastapi import FastAPI
 from service.engine.limiter import InferenceLimiter
 from service.engine.session import DepthSession, SessionConfig, load_session
 from service.errors import ModelLoadError
+from service.grpc.server import start_grpc_server
 from service.http.deps import ServiceState
 from service.http.docs import install_docs
 from service.http.guard import ResponseGuardMiddleware
@@ -74,14 +77,22 @@ def create_app(
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        limiter = InferenceLimiter(settings.max_concurrency, settings.queue_size, settings.timeout_s)
+        limiter = InferenceLimiter(
+            settings.max_concurrency,
+            settings.queue_size,
+            settings.timeout_s,
+            observe_wait=metrics.queue_wait.observe,
+        )
         metrics.watch_queue(lambda: limiter.waiting, lambda: limiter.running)
         state = ServiceState(settings=settings, metrics=metrics, limiter=limiter)
         app.state.service = state
+        grpc_server = await start_grpc_server(state) if settings.grpc_port else None
         loading = asyncio.create_task(_load_in_background(state, session_loader))
         try:
             yield
         finally:
+            if grpc_server is not None:  # in-flight calls get the same grace as HTTP requests
+                await grpc_server.stop(settings.shutdown_timeout_s)
             loading.cancel()  # a load still running finishes in its thread; nobody waits for its result
             with suppress(asyncio.CancelledError):
                 await loading

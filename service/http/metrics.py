@@ -1,4 +1,5 @@
-"""Prometheus metrics of one app: requests by route and status, latencies, queue depth, inferences in flight.
+"""Prometheus metrics of one app: requests by route and status (HTTP) or method and code (gRPC), latencies, the
+wait for an inference slot, seconds per stage (decode, inference, encode), queue depth, inferences in flight.
 
 Each app owns its registry (so several apps in one process, as in tests, do not collide). The request
 middleware is pure ASGI and labels by route template (`/v1/depth`), never by an arbitrary raw path, and by
@@ -23,6 +24,8 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 _LATENCY_BUCKETS_S = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0)
 UNMATCHED_ROUTE = "<unmatched>"
+#: The `stage` label values of `mrm_stage_seconds`, in the order a request passes them.
+STAGES = ("decode", "inference", "encode")
 KNOWN_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "DELETE", "PATCH", "OPTIONS", "TRACE", "CONNECT"})
 OTHER_METHOD = "other"
 
@@ -53,6 +56,32 @@ class ServiceMetrics:
             buckets=_LATENCY_BUCKETS_S,
             registry=self.registry,
         )
+        self.queue_wait = Histogram(
+            "mrm_queue_wait_seconds",
+            "Time an admitted request waits for an inference slot (REST and gRPC)",
+            buckets=(0.001, *_LATENCY_BUCKETS_S),
+            registry=self.registry,
+        )
+        self.stage_latency = Histogram(
+            "mrm_stage_seconds",
+            "Time one request spends in a stage of its work in the slot: decode, inference or encode",
+            ["stage"],
+            buckets=(0.001, *_LATENCY_BUCKETS_S),
+            registry=self.registry,
+        )
+        self.grpc_requests = Counter(
+            "mrm_grpc_requests",
+            "gRPC calls answered, by method of inference.GRPCInferenceService and status code name",
+            ["method", "code"],
+            registry=self.registry,
+        )
+        self.grpc_latency = Histogram(
+            "mrm_grpc_request_duration_seconds",
+            "Time from a gRPC call's start to its answer, by method",
+            ["method"],
+            buckets=_LATENCY_BUCKETS_S,
+            registry=self.registry,
+        )
         self.queue_depth = Gauge(
             "mrm_queue_depth", "Requests waiting for an inference slot", registry=self.registry
         )
@@ -65,6 +94,11 @@ class ServiceMetrics:
         """Read queue depth and in-flight count from the limiter at scrape time."""
         self.queue_depth.set_function(waiting)
         self.in_flight.set_function(running)
+
+    def observe_stages(self, decode_s: float, inference_s: float, encode_s: float) -> None:
+        """Record one request's seconds in each stage (one observation per stage)."""
+        for stage, seconds in zip(STAGES, (decode_s, inference_s, encode_s), strict=True):
+            self.stage_latency.labels(stage=stage).observe(seconds)
 
     def render(self) -> bytes:
         """The registry in the Prometheus text format."""

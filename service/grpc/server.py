@@ -1,0 +1,268 @@
+"""`inference.GRPCInferenceService` on `grpc_port`, in the REST app's process, event loop, session and limiter.
+
+Health, metadata and inference of `monoresmatch` as /v2 answers them over REST; the calls the protocol leaves
+optional (repository, statistics, shared memory, streaming) answer UNIMPLEMENTED. A REST v2 error becomes the
+gRPC status of its HTTP status (GRPC_CODES); QueueFullError and ModelNotReadyError also carry `retry-after`
+(seconds) in the trailing metadata, as REST's Retry-After. ServerReady and ModelReady answer `ready: false`
+(the protocol's answer, what `tritonclient`'s `is_*_ready` read) while the model loads, and ModelReady also
+for another model or version; metadata and inference answer UNAVAILABLE and NOT_FOUND for those.
+
+The server takes at most `max_concurrency + queue_size + RPC_RESERVE` calls at once (grpc answers
+RESOURCE_EXHAUSTED past it): gRPC reads a whole request before its handler runs, so this, with
+`max_receive_message_length = max_upload_bytes`, bounds the request bytes held as the REST body limit does.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+from functools import partial
+from typing import TypeVar
+
+import grpc
+import numpy as np
+from tritonclient.grpc import service_pb2 as pb
+from tritonclient.grpc import service_pb2_grpc
+
+from service.engine.session import DepthSession, ModelInfo
+from service.errors import ModelNotReadyError, OutputTooLargeError, QueueFullError, ServiceError
+from service.grpc.translate import infer_response, rest_body, tensor_metadata
+from service.http.deps import ServiceState, get_session
+from service.http.routes.v2 import SERVER_VERSION, status_of
+from service.maps.quantity import default_focal_px, to_quantity
+from service.protocols import v2
+
+log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+
+#: The gRPC status of each REST v2 status (service.http.routes.v2.status_of). 413 (a request or answer over
+#: its byte limit) is RESOURCE_EXHAUSTED, what grpc itself answers for a message over its size limit.
+GRPC_CODES: dict[int, grpc.StatusCode] = {
+    400: grpc.StatusCode.INVALID_ARGUMENT,
+    404: grpc.StatusCode.NOT_FOUND,
+    408: grpc.StatusCode.DEADLINE_EXCEEDED,
+    413: grpc.StatusCode.RESOURCE_EXHAUSTED,
+    499: grpc.StatusCode.CANCELLED,
+    503: grpc.StatusCode.UNAVAILABLE,
+    504: grpc.StatusCode.DEADLINE_EXCEEDED,
+}
+RETRY_AFTER_KEY = "retry-after"
+#: Calls admitted beyond the inference places: health and metadata calls while every place is taken.
+RPC_RESERVE = 8
+#: Room for the response's fields beside its raw output bytes in max_send_message_length, bytes.
+RESPONSE_OVERHEAD_BYTES = 64 * 1024
+
+
+def grpc_code(exc: ServiceError) -> grpc.StatusCode:
+    """The gRPC status for `exc`: that of its REST v2 status."""
+    return GRPC_CODES.get(status_of(exc), grpc.StatusCode.INVALID_ARGUMENT)
+
+
+def _trailing_metadata(exc: ServiceError) -> tuple[tuple[str, str], ...]:
+    if isinstance(exc, QueueFullError | ModelNotReadyError):
+        return ((RETRY_AFTER_KEY, str(exc.retry_after_s)),)
+    return ()
+
+
+def served_session(state: ServiceState, model_name: str, model_version: str) -> DepthSession:
+    """The ready session when the call names the served model (and version, if any), else 404 / 503."""
+    if model_name != v2.MODEL_NAME:
+        raise v2.UnknownModelError(f"unknown model {model_name!r}: this server serves {v2.MODEL_NAME!r}")
+    session = get_session(state)
+    if model_version and model_version != session.info.version:
+        raise v2.UnknownModelError(
+            f"unknown version {model_version!r} of {v2.MODEL_NAME!r}: it serves {session.info.version!r}"
+        )
+    return session
+
+
+@dataclass(frozen=True)
+class Answer:
+    """The response and the seconds its request spent in each stage."""
+
+    response: pb.ModelInferResponse
+    decode_s: float
+    inference_s: float
+    encode_s: float
+
+
+def _check_output_size(image: np.ndarray, outputs: int, max_output_bytes: int) -> None:
+    size = image.shape[0] * image.shape[1] * 4 * outputs
+    if size > max_output_bytes:
+        raise OutputTooLargeError(
+            f"the outputs for a {image.shape[1]}x{image.shape[0]} image are {size} bytes, over "
+            f"max_output_bytes={max_output_bytes}: send a smaller image"
+        )
+
+
+def _response_parameters(info: ModelInfo, focal_px: float, run_s: float) -> dict[str, v2.ParameterValue]:
+    """REST v2's response parameters: focal length and baseline used, the model, the inference time."""
+    parameters: dict[str, v2.ParameterValue] = {
+        "focal_px": focal_px,
+        "baseline_m": info.train_baseline_m,
+        "model_id": info.model_id,
+        "trained": info.trained,
+        "inference_ms": round(run_s * 1000, 1),
+    }
+    if info.warning is not None:
+        parameters["warning"] = info.warning
+    return parameters
+
+
+def process(
+    request: pb.ModelInferRequest, session: DepthSession, max_pixels: int, max_output_bytes: int
+) -> Answer:
+    """Decode, infer, encode one inference call (blocking; runs in the inference slot, as REST v2's)."""
+    start = time.perf_counter()
+    parsed = v2.parse_request(*rest_body(request), max_pixels=max_pixels)
+    _check_output_size(parsed.image, len(parsed.outputs), max_output_bytes)
+    decoded = time.perf_counter()
+    disp_px = session.predict(parsed.image)
+    inferred = time.perf_counter()
+    info = session.info
+    width = parsed.image.shape[1]
+    focal = (
+        parsed.focal_px if parsed.focal_px is not None else default_focal_px(info.train_focal_ratio, width)
+    )
+    maps = [(out, to_quantity(disp_px, out.quantity, focal, info.train_baseline_m)) for out in parsed.outputs]
+    response = infer_response(
+        maps,
+        model_version=info.version,
+        request_id=parsed.request_id,
+        parameters=_response_parameters(info, focal, inferred - decoded),
+    )
+    return Answer(response, decoded - start, inferred - decoded, time.perf_counter() - inferred)
+
+
+# The method names are the protocol's (CamelCase), as the generated base class declares them.
+class InferenceServicer(service_pb2_grpc.GRPCInferenceServiceServicer):
+    """The protocol's calls over one app's ServiceState; every answer is counted in its metrics."""
+
+    def __init__(self, state: ServiceState) -> None:
+        self.state = state
+
+    async def _answer(
+        self, method: str, context: grpc.aio.ServicerContext, handler: Callable[[], Awaitable[T]]
+    ) -> T:
+        """`await handler()`, its ServiceError as the matching gRPC status, the call counted and timed."""
+        start = time.perf_counter()
+        code = grpc.StatusCode.OK
+        try:
+            return await handler()
+        except ServiceError as exc:
+            code = grpc_code(exc)
+            await context.abort(code, exc.detail, trailing_metadata=_trailing_metadata(exc))
+            raise  # abort raises; this line is never reached
+        except asyncio.CancelledError:
+            code = grpc.StatusCode.CANCELLED
+            raise
+        except Exception:
+            code = grpc.StatusCode.INTERNAL
+            log.exception("gRPC %s failed", method)
+            await context.abort(code, "internal error (details in the server log)")
+            raise
+        finally:
+            metrics = self.state.metrics
+            metrics.grpc_requests.labels(method=method, code=code.name).inc()
+            metrics.grpc_latency.labels(method=method).observe(time.perf_counter() - start)
+
+    async def ServerLive(
+        self, request: pb.ServerLiveRequest, context: grpc.aio.ServicerContext
+    ) -> pb.ServerLiveResponse:
+        async def live() -> pb.ServerLiveResponse:
+            return pb.ServerLiveResponse(live=True)
+
+        return await self._answer("ServerLive", context, live)
+
+    async def ServerReady(
+        self, request: pb.ServerReadyRequest, context: grpc.aio.ServicerContext
+    ) -> pb.ServerReadyResponse:
+        async def ready() -> pb.ServerReadyResponse:
+            return pb.ServerReadyResponse(ready=self.state.session is not None)
+
+        return await self._answer("ServerReady", context, ready)
+
+    async def ModelReady(
+        self, request: pb.ModelReadyRequest, context: grpc.aio.ServicerContext
+    ) -> pb.ModelReadyResponse:
+        async def ready() -> pb.ModelReadyResponse:
+            try:
+                served_session(self.state, request.name, request.version)
+            except (ModelNotReadyError, v2.UnknownModelError):
+                return pb.ModelReadyResponse(ready=False)
+            return pb.ModelReadyResponse(ready=True)
+
+        return await self._answer("ModelReady", context, ready)
+
+    async def ServerMetadata(
+        self, request: pb.ServerMetadataRequest, context: grpc.aio.ServicerContext
+    ) -> pb.ServerMetadataResponse:
+        async def metadata() -> pb.ServerMetadataResponse:
+            return pb.ServerMetadataResponse(
+                name=v2.MODEL_NAME, version=SERVER_VERSION, extensions=list(v2.EXTENSIONS)
+            )
+
+        return await self._answer("ServerMetadata", context, metadata)
+
+    async def ModelMetadata(
+        self, request: pb.ModelMetadataRequest, context: grpc.aio.ServicerContext
+    ) -> pb.ModelMetadataResponse:
+        async def metadata() -> pb.ModelMetadataResponse:
+            session = served_session(self.state, request.name, request.version)
+            return pb.ModelMetadataResponse(
+                name=v2.MODEL_NAME,
+                versions=[session.info.version],
+                platform=v2.PLATFORM,
+                inputs=tensor_metadata(v2.INPUTS),
+                outputs=tensor_metadata(v2.OUTPUTS),
+            )
+
+        return await self._answer("ModelMetadata", context, metadata)
+
+    async def ModelInfer(
+        self, request: pb.ModelInferRequest, context: grpc.aio.ServicerContext
+    ) -> pb.ModelInferResponse:
+        return await self._answer("ModelInfer", context, partial(self._infer, request, context))
+
+    async def _infer(
+        self, request: pb.ModelInferRequest, context: grpc.aio.ServicerContext
+    ) -> pb.ModelInferResponse:
+        state = self.state
+        session = served_session(state, request.model_name, request.model_version)
+        settings = state.settings
+
+        async def gone() -> bool:
+            return bool(context.cancelled())
+
+        async with state.limiter.admit():
+            job = partial(process, request, session, settings.max_pixels, settings.max_output_bytes)
+            result = await state.limiter.run(job, gone)
+        answer = result.value
+        state.metrics.inference_latency.observe(answer.inference_s)
+        state.metrics.observe_stages(answer.decode_s, answer.inference_s, answer.encode_s)
+        return answer.response
+
+
+async def start_grpc_server(state: ServiceState) -> grpc.aio.Server:
+    """Bind `settings.host:settings.grpc_port` and start serving `state` (call from the app's event loop).
+
+    Raises RuntimeError (grpc's) when the address cannot be bound.
+    """
+    settings = state.settings
+    server = grpc.aio.server(
+        options=[
+            ("grpc.max_receive_message_length", settings.max_upload_bytes),
+            ("grpc.max_send_message_length", settings.max_output_bytes + RESPONSE_OVERHEAD_BYTES),
+        ],
+        maximum_concurrent_rpcs=settings.max_concurrency + settings.queue_size + RPC_RESERVE,
+    )
+    service_pb2_grpc.add_GRPCInferenceServiceServicer_to_server(InferenceServicer(state), server)
+    address = f"{settings.host}:{settings.grpc_port}"
+    server.add_insecure_port(address)
+    await server.start()
+    log.info("gRPC (Open Inference Protocol) on %s", address)
+    return server
