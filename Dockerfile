@@ -80,8 +80,9 @@ USER 10001:10001
 WORKDIR /srv
 ENV MRM_HOST=0.0.0.0 \
     MRM_PORT=8000 \
+    MRM_GRPC_PORT=8081 \
     MRM_MODEL_PATH=/models/${WEIGHTS:-monoresmatch}.onnx
-EXPOSE 8000
+EXPOSE 8000 8081
 # Ready = model loaded and warmed up. python:3.11-slim has no curl: the probe is urllib, on MRM_PORT.
 HEALTHCHECK --interval=30s --timeout=5s --start-period=60s --retries=3 CMD ["python", "-m", "service.healthcheck"]
 # SIGTERM (docker stop) lets in-flight requests finish, up to MRM_SHUTDOWN_TIMEOUT_S (30 s; docker stop's

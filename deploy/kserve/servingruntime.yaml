@@ -1,6 +1,7 @@
 # A KServe runtime for the depth service: its own container (mrm-serve) speaking the Open Inference Protocol
-# (REST v2) on KServe's port 8080. The InferenceService (inferenceservice.yaml) selects it by model format;
-# KServe's storage initializer puts the model from `storageUri` in /mnt/models.
+# over REST (v2) on KServe's port 8080 and over gRPC (grpc-v2) on KServe's port 8081, the port named h2c (HTTP/2
+# cleartext), from the same process, model and queue. The InferenceService (inferenceservice.yaml) selects it
+# by model format; KServe's storage initializer puts the model from `storageUri` in /mnt/models.
 apiVersion: serving.kserve.io/v1alpha1
 kind: ServingRuntime
 metadata:
@@ -17,17 +18,24 @@ spec:
       autoSelect: true
   protocolVersions:
     - v2
+    - grpc-v2
   containers:
     - name: kserve-container
       image: monoresmatch-serve:0.1.0
       ports:
-        - containerPort: 8080
+        - name: http1
+          containerPort: 8080
+          protocol: TCP
+        - name: h2c
+          containerPort: 8081
           protocol: TCP
       env:
         - name: MRM_HOST
           value: "0.0.0.0"
         - name: MRM_PORT
           value: "8080"
+        - name: MRM_GRPC_PORT
+          value: "8081"
         - name: MRM_MODEL_PATH
           value: /mnt/models/monoresmatch.onnx
         - name: MRM_THREADS

@@ -197,7 +197,7 @@ def test_kserve_runtime_and_inference_service_field_by_field(monkeypatch: pytest
     assert (runtime["apiVersion"], runtime["kind"]) == ("serving.kserve.io/v1alpha1", "ServingRuntime")
     assert (isvc["apiVersion"], isvc["kind"]) == ("serving.kserve.io/v1beta1", "InferenceService")
     assert set(runtime["spec"]) <= {"annotations", "supportedModelFormats", "protocolVersions", "containers"}
-    assert runtime["spec"]["protocolVersions"] == ["v2"]
+    assert runtime["spec"]["protocolVersions"] == ["v2", "grpc-v2"]
     predictor = isvc["spec"]["predictor"]
     assert set(predictor) <= {"minReplicas", "maxReplicas", "scaleMetric", "scaleTarget", "model"}
     assert predictor["scaleMetric"] == "cpu" and 0 < predictor["scaleTarget"] <= 100
@@ -214,7 +214,11 @@ def test_kserve_runtime_and_inference_service_field_by_field(monkeypatch: pytest
     assert container["name"] == "kserve-container"  # the name KServe injects the model mount into
     _validate_fragment("container-v1", container)
     settings = _settings_from(_env(container), monkeypatch)
-    assert [p["containerPort"] for p in container["ports"]] == [settings.port]
+    # KServe's convention: REST on 8080, gRPC on 8081 in the port named h2c.
+    ports = [(p["name"], p["containerPort"]) for p in container["ports"]]
+    assert (
+        ports == [("http1", settings.port), ("h2c", settings.grpc_port)] == [("http1", 8080), ("h2c", 8081)]
+    )
     assert PurePosixPath(settings.model_path).parent == PurePosixPath(
         "/mnt/models"
     )  # the storage initializer's
