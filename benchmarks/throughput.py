@@ -48,8 +48,8 @@ def images_per_s(
 ) -> dict[int, list[float]]:
     """{jobs: images/s of each round}, the modes interleaved round by round."""
     from service.engine.session import SessionConfig, load_session
-    from service.maps.answer import Camera, MapRequest
     from service.maps.codec import OutputFormat
+    from service.maps.pipeline import Camera, MapRequest
     from service.maps.quantity import Quantity
     from service.offline.predict import PredictOptions, run
 

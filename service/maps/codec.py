@@ -23,6 +23,7 @@ from service.errors import (
     ImageTooSmallError,
     UnsupportedImageError,
 )
+from service.maps.exif import FocalTags, read_focal_tags
 from service.maps.png16 import png16_bytes
 from service.maps.pointcloud import max_ply_bytes
 from service.maps.quantity import Quantity
@@ -80,14 +81,23 @@ def decode_image(data: bytes, *, max_pixels: int, min_side_px: int = MIN_SIDE_PX
     UnsupportedImageError; a broken or truncated file -> CorruptImageError. Error details name the format
     and the problem, never the decoder's own message (it exposes library internals).
     """
+    return decode_image_and_tags(data, max_pixels=max_pixels, min_side_px=min_side_px)[0]
+
+
+def decode_image_and_tags(
+    data: bytes, *, max_pixels: int, min_side_px: int = MIN_SIDE_PX
+) -> tuple[np.ndarray, FocalTags]:
+    """`decode_image`'s RGB array, and the lens tags of the file's EXIF (`service.maps.exif`), read before the
+    orientation is applied (applying it drops the orientation tag). The same checks and errors."""
     with _open_checked(data, max_pixels, min_side_px) as image:
+        tags = read_focal_tags(image)
         try:
             image.load()
             # in place: without an orientation tag, a copy would be made of the whole image for nothing
             ImageOps.exif_transpose(image, in_place=True)
         except Exception as exc:  # Pillow's decoders raise many types on truncated or fuzzed data
             raise CorruptImageError(f"corrupt or truncated {image.format} image") from exc
-        return _to_rgb(image)
+        return _to_rgb(image), tags
 
 
 def peek_size(data: bytes, *, max_pixels: int, min_side_px: int = MIN_SIDE_PX) -> tuple[int, int]:
@@ -239,12 +249,19 @@ def magma(t: np.ndarray) -> np.ndarray:
     return np.rint(np.clip(rgb, 0.0, 1.0) * 255).astype(np.uint8)
 
 
-def colorize(values: np.ndarray) -> np.ndarray:
-    """(H, W) map -> (H, W, 3) uint8 RGB: magma over the map's valid (finite, > 0) min..max; invalid black."""
+def valid_range(values: np.ndarray) -> tuple[float, float] | None:
+    """(min, max) of the map's valid (finite, > 0) values, None if there is none."""
+    valid = values[np.isfinite(values) & (values > 0)]
+    return (float(valid.min()), float(valid.max())) if valid.size else None
+
+
+def colorize(values: np.ndarray, value_range: tuple[float, float] | None = None) -> np.ndarray:
+    """(H, W) map -> (H, W, 3) uint8 RGB: magma over `value_range` (default: the map's valid (finite, > 0)
+    min..max; values outside it take the end colours); invalid black."""
     valid = np.isfinite(values) & (values > 0)
     colours = np.zeros((*values.shape, 3), dtype=np.uint8)
     if valid.any():
-        low, high = float(values[valid].min()), float(values[valid].max())
+        low, high = value_range if value_range is not None else (valid_range(values) or (0.0, 0.0))
         t = (values - low) / (high - low) if high > low else np.ones_like(values)
         colours[valid] = magma(t[valid])
     return colours

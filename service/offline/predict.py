@@ -27,8 +27,8 @@ from tqdm import tqdm
 from service.cli_common import OneLineArgumentParser, fail, setup_logging
 from service.engine.session import DepthSession, SessionConfig, load_session
 from service.errors import ImageError, ModelLoadError, UnsupportedParameterError
-from service.maps.answer import Camera, MapRequest, check_request, predict_maps, render
-from service.maps.codec import OutputFormat, decode_image
+from service.maps.codec import OutputFormat
+from service.maps.pipeline import Camera, MapRequest, check_request, decode, predict, render
 from service.maps.pointcloud import DEFAULT_MAX_DEPTH_M, Intrinsics, check_camera
 from service.maps.quantity import Quantity
 from service.offline.throughput import ordered_map
@@ -152,9 +152,8 @@ def write_atomically(path: Path, data: bytes) -> None:
 
 def predict_file(session: DepthSession, source: Path, options: PredictOptions) -> tuple[bytes, str]:
     """Decode -> predict -> encode one file: (encoded bytes, extension). Raises ImageError, OSError."""
-    image = decode_image(source.read_bytes(), max_pixels=options.max_pixels)
-    disp_px, uncertainty_px = predict_maps(session, image, options.request)
-    encoded = render(image, disp_px, uncertainty_px, options.request, session.info).encoded
+    decoded = decode(source.read_bytes(), max_pixels=options.max_pixels)
+    encoded = render(predict(session, decoded, options.request), options.request).encoded
     return encoded.body, encoded.extension
 
 

@@ -26,8 +26,8 @@ from tqdm import tqdm
 
 from service.engine.session import DepthSession
 from service.errors import ImageError
-from service.maps.answer import MapRequest, default_focal, predict_maps, quantity_map, render
 from service.maps.codec import colorize
+from service.maps.pipeline import MapRequest, predict, quantity_map, render
 
 VIDEO_SUFFIXES = frozenset({".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm"})
 MP4_FOURCC = "mp4v"
@@ -98,9 +98,7 @@ def video_to_mp4(
                     writer = cv2.VideoWriter(tmp_name, fourcc, fps, (2 * width, height))
                     if not writer.isOpened():
                         raise VideoError(f"OpenCV cannot write {MP4_FOURCC} video to {output.name}")
-                disp_px, uncertainty_px = predict_maps(session, rgb, request)
-                focal = default_focal(request, session.info, width)
-                values = quantity_map(disp_px, uncertainty_px, request.quantity, focal, session.info)
+                values = quantity_map(predict(session, rgb, request), request.quantity)
                 writer.write(np.concatenate([rgb, colorize(values)], axis=1)[..., ::-1])
                 count += 1
                 bar.update()
@@ -129,8 +127,7 @@ def video_to_npy(
     try:
         with _progress(source, total) as bar:
             for rgb in _frames(cv2, capture, max_pixels):
-                disp_px, uncertainty_px = predict_maps(session, rgb, request)
-                body = render(rgb, disp_px, uncertainty_px, request, session.info).encoded.body
+                body = render(predict(session, rgb, request), request).encoded.body
                 (tmp / f"{count:06d}.npy").write_bytes(body)
                 count += 1
                 bar.update()

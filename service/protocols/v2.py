@@ -29,7 +29,8 @@ import numpy as np
 from pydantic import BaseModel, Field, ValidationError
 
 from service.errors import BadRequestError, ImageTooLargeError, ImageTooSmallError, ServiceError
-from service.maps.codec import MIN_SIDE_PX, decode_image
+from service.maps.codec import MIN_SIDE_PX
+from service.maps.pipeline import decode
 from service.maps.quantity import DISPARITY_QUANTITIES, Quantity
 
 MODEL_NAME = "monoresmatch"
@@ -119,6 +120,10 @@ INPUTS = (
 OUTPUTS = tuple(
     MetadataTensor(name=q.value, datatype="FP32", shape=[1, -1, -1]) for q in DISPARITY_QUANTITIES
 )
+#: The third output, of models exported with flip only.
+UNCERTAINTY_OUTPUT = MetadataTensor(name=Quantity.UNCERTAINTY.value, datatype="FP32", shape=[1, -1, -1])
+#: What the `outputs` and the `quantity` parameter may name.
+OUTPUT_QUANTITIES = tuple(Quantity)
 
 
 @dataclass(frozen=True)
@@ -131,12 +136,14 @@ class OutputRequest:
 
 @dataclass(frozen=True)
 class ParsedRequest:
-    """What an inference request asks for: the (H, W, 3) uint8 RGB image, outputs, focal length, its id."""
+    """What an inference request asks for: the (H, W, 3) uint8 RGB image, outputs, focal length, its id, and
+    the focal an encoded image's EXIF gives (None: none usable, or a raw tensor)."""
 
     image: np.ndarray
     outputs: tuple[OutputRequest, ...]
     focal_px: float | None
     request_id: str | None
+    exif_focal_px: float | None = None
 
 
 def _one_line(exc: ValidationError) -> str:
@@ -253,9 +260,9 @@ def _encoded_image(tensor: RequestInput, raw: bytes | None) -> bytes:
 
 def _quantity(parameters: dict[str, ParameterValue]) -> Quantity:
     value = parameters.get("quantity", Quantity.DISPARITY.value)
-    if isinstance(value, str) and value in {q.value for q in DISPARITY_QUANTITIES}:
+    if isinstance(value, str) and value in {q.value for q in OUTPUT_QUANTITIES}:
         return Quantity(value)
-    choices = ", ".join(q.value for q in DISPARITY_QUANTITIES)
+    choices = ", ".join(q.value for q in OUTPUT_QUANTITIES)
     raise TensorError(f"parameter quantity={value!r} is not one of {choices}")
 
 
@@ -274,8 +281,8 @@ def _outputs(request: InferenceRequest) -> tuple[OutputRequest, ...]:
         return (OutputRequest(_quantity(request.parameters), default_binary),)
     chosen = []
     for output in request.outputs:
-        if output.name not in {q.value for q in DISPARITY_QUANTITIES}:
-            names = ", ".join(repr(q.value) for q in DISPARITY_QUANTITIES)
+        if output.name not in {q.value for q in OUTPUT_QUANTITIES}:
+            names = ", ".join(repr(q.value) for q in OUTPUT_QUANTITIES)
             raise TensorError(f"unknown output {output.name!r}: the model gives {names}")
         chosen.append(
             OutputRequest(Quantity(output.name), output.parameters.get("binary_data", default_binary) is True)
@@ -295,10 +302,9 @@ def parse_request(body: bytes, header_length: str | None, *, max_pixels: int) ->
     outputs = _outputs(request)
     focal_px = _focal_px(request.parameters)
     if tensor.name == IMAGE_INPUT:
-        image = _raw_image(tensor, raw, max_pixels)
-    else:
-        image = decode_image(_encoded_image(tensor, raw), max_pixels=max_pixels)
-    return ParsedRequest(image, outputs, focal_px, request.id)
+        return ParsedRequest(_raw_image(tensor, raw, max_pixels), outputs, focal_px, request.id)
+    decoded = decode(_encoded_image(tensor, raw), max_pixels=max_pixels)
+    return ParsedRequest(decoded.image, outputs, focal_px, request.id, decoded.exif_focal_px)
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,6 @@ bounded by `max_concurrency` images (see `service.engine.limiter`).
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from functools import partial
 from typing import Annotated, Any
@@ -21,8 +20,8 @@ from service.errors import OutputTooLargeError
 from service.http.deps import LimiterDep, MetricsDep, SessionDep, SettingsDep
 from service.http.routes.ops import DetailResponse
 from service.http.upload import IMAGE_FIELD, read_image_bytes
-from service.maps.answer import Camera, MapRequest, Rendered, check_request, predict_maps, render
-from service.maps.codec import PNG_SCALE, OutputFormat, decode_image, encoded_size, peek_size
+from service.maps.codec import PNG_SCALE, OutputFormat, encoded_size, peek_size
+from service.maps.pipeline import Camera, MapRequest, Rendered, check_request, decode, predict, render
 from service.maps.pointcloud import DEFAULT_MAX_DEPTH_M, PLY_MEDIA_TYPE
 from service.maps.quantity import Quantity
 
@@ -107,12 +106,11 @@ class _Job:
 
 @dataclass(frozen=True)
 class _Answer:
-    """The encoded answer, the image size and the seconds the model ran."""
+    """The encoded answer (with its step timings) and the image size."""
 
     rendered: Rendered
     height: int
     width: int
-    inference_s: float
 
 
 def _check_output_size(fmt: OutputFormat, width: int, height: int, max_output_bytes: int) -> None:
@@ -126,36 +124,35 @@ def _check_output_size(fmt: OutputFormat, width: int, height: int, max_output_by
 
 def _process(data: bytes, job: _Job, session: DepthSession) -> _Answer:
     """Decode, infer, encode (blocking; runs in the inference slot)."""
-    image = decode_image(data, max_pixels=job.max_pixels)
-    height, width = image.shape[:2]
-    start = time.perf_counter()
-    disp_px, uncertainty_px = predict_maps(session, image, job.request)
-    inference_s = time.perf_counter() - start
-    rendered = render(image, disp_px, uncertainty_px, job.request, session.info)
-    del image, disp_px, uncertainty_px
+    prediction = predict(session, decode(data, max_pixels=job.max_pixels), job.request)
+    height, width = prediction.disparity_px.shape
+    rendered = render(prediction, job.request)
+    del prediction
     if height * width >= RELEASE_AFTER_PIXELS:
         release_freed_memory()
-    return _Answer(rendered, height, width, inference_s)
+    return _Answer(rendered, height, width)
 
 
 def _response_headers(info: ModelInfo, quantity: Quantity, answer: _Answer) -> dict[str, str]:
-    focal_px, inference_ms = answer.rendered.focal_px, answer.inference_s * 1000
-    height, width = answer.height, answer.width
+    rendered = answer.rendered
+    inference_ms = rendered.timings.inference_s * 1000
     headers = {
         "X-MRM-Quantity": quantity.value,
         "X-MRM-Unit": quantity.unit,
         "X-MRM-PNG-Scale": str(PNG_SCALE),
-        "X-MRM-Focal-Px": f"{focal_px:.6g}",
+        "X-MRM-Focal-Px": f"{rendered.focal_px:.6g}",
+        "X-MRM-Focal-Source": rendered.focal_source.value,
+        "X-MRM-Aspect-Stretch": f"{rendered.aspect_stretch:.6g}",
         "X-MRM-Baseline-M": f"{info.train_baseline_m:.6g}",
-        "X-MRM-Image-Size": f"{width}x{height}",
+        "X-MRM-Image-Size": f"{answer.width}x{answer.height}",
         "X-MRM-Model-Id": info.model_id,
         "X-MRM-Model-Trained": str(info.trained).lower(),
         "X-MRM-Inference-Ms": f"{inference_ms:.1f}",
     }
-    if answer.rendered.points is not None:
-        headers["X-MRM-Points"] = str(answer.rendered.points)
-    if info.warning is not None:
-        headers["X-MRM-Warning"] = info.warning
+    if rendered.points is not None:
+        headers["X-MRM-Points"] = str(rendered.points)
+    if rendered.warning is not None:
+        headers["X-MRM-Warning"] = rendered.warning
     return headers
 
 
@@ -223,7 +220,7 @@ async def estimate_depth(
         job = _Job(map_request, settings.max_pixels)
         result = await limiter.run(partial(_process, data, job, session), request.is_disconnected)
     answer = result.value
-    metrics.inference_latency.observe(answer.inference_s)
+    metrics.inference_latency.observe(answer.rendered.timings.inference_s)
     headers = _response_headers(session.info, quantity, answer)
     encoded = answer.rendered.encoded
     return Response(encoded.body, media_type=encoded.media_type, headers=headers)

@@ -16,13 +16,12 @@ from dataclasses import dataclass
 from functools import partial
 from typing import Any
 
-import numpy as np
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.engine.session import DepthSession, ModelInfo
+from service.engine.session import DepthSession
 from service.errors import (
     BodyTimeoutError,
     BodyTooLargeError,
@@ -35,7 +34,19 @@ from service.errors import (
 )
 from service.http.deps import ServiceState, get_session, get_state
 from service.http.handlers import CLIENT_CLOSED_REQUEST
-from service.maps.quantity import default_focal_px, to_quantity
+from service.maps.codec import OutputFormat
+from service.maps.pipeline import (
+    Camera,
+    Decoded,
+    MapRequest,
+    Prediction,
+    Timings,
+    answer_warning,
+    check_uncertainty,
+    predict,
+    quantity_map,
+)
+from service.maps.quantity import Quantity
 from service.protocols import v2
 
 PREFIX = "/v2"
@@ -154,7 +165,7 @@ def _metadata(session: DepthSession) -> v2.ModelMetadata:
         versions=[session.info.version],
         platform=v2.PLATFORM,
         inputs=list(v2.INPUTS),
-        outputs=list(v2.OUTPUTS),
+        outputs=[*v2.OUTPUTS, *([v2.UNCERTAINTY_OUTPUT] if session.has_uncertainty else [])],
     )
 
 
@@ -216,23 +227,22 @@ _INFER_RESPONSES: dict[int | str, dict[str, Any]] = {
 }
 
 
-def _maps(
-    disp_px: np.ndarray, parsed: v2.ParsedRequest, focal_px: float, baseline_m: float
-) -> list[tuple[v2.OutputRequest, np.ndarray]]:
-    return [(out, to_quantity(disp_px, out.quantity, focal_px, baseline_m)) for out in parsed.outputs]
-
-
-def _response_parameters(info: ModelInfo, focal_px: float, run_s: float) -> dict[str, v2.ParameterValue]:
-    """What /v1 says in its X-MRM-* headers: focal length and baseline used, the model, the inference time."""
+def _response_parameters(prediction: Prediction, metric: bool) -> dict[str, v2.ParameterValue]:
+    """What /v1 says in its X-MRM-* headers: focal length (and its source) and baseline used, the aspect
+    stretch, the model, the inference time, the warning."""
+    info = prediction.info
     parameters: dict[str, v2.ParameterValue] = {
-        "focal_px": focal_px,
+        "focal_px": prediction.focal.px,
+        "focal_source": prediction.focal.source.value,
+        "aspect_stretch": prediction.aspect_stretch,
         "baseline_m": info.train_baseline_m,
         "model_id": info.model_id,
         "trained": info.trained,
-        "inference_ms": round(run_s * 1000, 1),
+        "inference_ms": round(prediction.timings.inference_s * 1000, 1),
     }
-    if info.warning is not None:
-        parameters["warning"] = info.warning
+    warning = answer_warning(prediction, metric)
+    if warning is not None:
+        parameters["warning"] = warning
     return parameters
 
 
@@ -259,25 +269,24 @@ def _check_output_size(parsed: v2.ParsedRequest, max_output_bytes: int) -> None:
         )
 
 
-def _process(job: _Job, session: DepthSession) -> tuple[v2.EncodedResponse, float]:
+def _process(job: _Job, session: DepthSession) -> tuple[v2.EncodedResponse, Timings]:
     """Parse and decode, infer, encode (blocking; runs in the inference slot, as /v1's decode-infer-encode)."""
-    parsed = v2.parse_request(job.body, job.header_length, max_pixels=job.max_pixels)
-    _check_output_size(parsed, job.max_output_bytes)
     start = time.perf_counter()
-    disp_px = session.predict(parsed.image)
-    run_s = time.perf_counter() - start
-    info = session.info
-    width = parsed.image.shape[1]
-    focal = (
-        parsed.focal_px if parsed.focal_px is not None else default_focal_px(info.train_focal_ratio, width)
-    )
+    parsed = v2.parse_request(job.body, job.header_length, max_pixels=job.max_pixels)
+    decoded = Decoded(parsed.image, parsed.exif_focal_px, time.perf_counter() - start)
+    _check_output_size(parsed, job.max_output_bytes)
+    quantities = [out.quantity for out in parsed.outputs]
+    if Quantity.UNCERTAINTY in quantities:
+        check_uncertainty(session)
+    request = MapRequest(Quantity.DISPARITY, OutputFormat.NPY, Camera(focal_px=parsed.focal_px))
+    prediction = predict(session, decoded, request, with_uncertainty=Quantity.UNCERTAINTY in quantities)
     encoded = v2.encode_response(
-        _maps(disp_px, parsed, focal, info.train_baseline_m),
-        model_version=info.version,
+        [(out, quantity_map(prediction, out.quantity)) for out in parsed.outputs],
+        model_version=prediction.info.version,
         request_id=parsed.request_id,
-        parameters=_response_parameters(info, focal, run_s),
+        parameters=_response_parameters(prediction, Quantity.DEPTH in quantities),
     )
-    return encoded, run_s
+    return encoded, prediction.timings
 
 
 async def _infer(request: Request, model_name: str, model_version: str | None) -> Response:
@@ -292,8 +301,8 @@ async def _infer(request: Request, model_name: str, model_version: str | None) -
             settings.max_output_bytes,
         )
         result = await state.limiter.run(partial(_process, job, session), request.is_disconnected)
-    encoded, run_s = result.value
-    state.metrics.inference_latency.observe(run_s)
+    encoded, timings = result.value
+    state.metrics.inference_latency.observe(timings.inference_s)
     return Response(encoded.body, media_type=encoded.media_type, headers=encoded.headers)
 
 
