@@ -18,21 +18,20 @@ import asyncio
 import logging
 import time
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 from typing import TypeVar
 
 import grpc
-import numpy as np
 from tritonclient.grpc import service_pb2 as pb
 from tritonclient.grpc import service_pb2_grpc
 
-from service.engine.session import DepthSession, ModelInfo
+from service.engine.session import DepthSession
 from service.errors import ModelNotReadyError, OutputTooLargeError, QueueFullError, ServiceError
 from service.grpc.translate import infer_response, rest_body, tensor_metadata
 from service.http.deps import ServiceState, get_session
 from service.http.routes.v2 import SERVER_VERSION, status_of
-from service.maps.quantity import default_focal_px, to_quantity
+from service.maps.pipeline import Timings
 from service.protocols import v2
 
 log = logging.getLogger(__name__)
@@ -82,60 +81,41 @@ def served_session(state: ServiceState, model_name: str, model_version: str) -> 
 
 @dataclass(frozen=True)
 class Answer:
-    """The response and the seconds its request spent in each stage."""
+    """The response and the seconds its request spent in each step."""
 
     response: pb.ModelInferResponse
-    decode_s: float
-    inference_s: float
-    encode_s: float
+    timings: Timings
 
 
-def _check_output_size(image: np.ndarray, outputs: int, max_output_bytes: int) -> None:
-    size = image.shape[0] * image.shape[1] * 4 * outputs
+def _check_output_size(parsed: v2.ParsedRequest, max_output_bytes: int) -> None:
+    """Refuse (413) before inference outputs (4 bytes a value) larger than `max_output_bytes`."""
+    height, width = parsed.image.shape[:2]
+    size = height * width * 4 * len(parsed.outputs)
     if size > max_output_bytes:
         raise OutputTooLargeError(
-            f"the outputs for a {image.shape[1]}x{image.shape[0]} image are {size} bytes, over "
+            f"the outputs for a {width}x{height} image are {size} bytes, over "
             f"max_output_bytes={max_output_bytes}: send a smaller image"
         )
-
-
-def _response_parameters(info: ModelInfo, focal_px: float, run_s: float) -> dict[str, v2.ParameterValue]:
-    """REST v2's response parameters: focal length and baseline used, the model, the inference time."""
-    parameters: dict[str, v2.ParameterValue] = {
-        "focal_px": focal_px,
-        "baseline_m": info.train_baseline_m,
-        "model_id": info.model_id,
-        "trained": info.trained,
-        "inference_ms": round(run_s * 1000, 1),
-    }
-    if info.warning is not None:
-        parameters["warning"] = info.warning
-    return parameters
 
 
 def process(
     request: pb.ModelInferRequest, session: DepthSession, max_pixels: int, max_output_bytes: int
 ) -> Answer:
-    """Decode, infer, encode one inference call (blocking; runs in the inference slot, as REST v2's)."""
+    """Parse and decode, infer, encode one call (blocking; runs in the inference slot, as REST v2's): the REST
+    v2 codec and the pipeline's predict step (`v2.predict_outputs`), only the messages are gRPC's."""
     start = time.perf_counter()
     parsed = v2.parse_request(*rest_body(request), max_pixels=max_pixels)
-    _check_output_size(parsed.image, len(parsed.outputs), max_output_bytes)
-    decoded = time.perf_counter()
-    disp_px = session.predict(parsed.image)
-    inferred = time.perf_counter()
-    info = session.info
-    width = parsed.image.shape[1]
-    focal = (
-        parsed.focal_px if parsed.focal_px is not None else default_focal_px(info.train_focal_ratio, width)
-    )
-    maps = [(out, to_quantity(disp_px, out.quantity, focal, info.train_baseline_m)) for out in parsed.outputs]
+    decode_s = time.perf_counter() - start
+    _check_output_size(parsed, max_output_bytes)
+    outputs = v2.predict_outputs(parsed, decode_s, session)
+    start = time.perf_counter()
     response = infer_response(
-        maps,
-        model_version=info.version,
+        outputs.maps,
+        model_version=outputs.prediction.info.version,
         request_id=parsed.request_id,
-        parameters=_response_parameters(info, focal, inferred - decoded),
+        parameters=outputs.parameters,
     )
-    return Answer(response, decoded - start, inferred - decoded, time.perf_counter() - inferred)
+    return Answer(response, replace(outputs.prediction.timings, encode_s=time.perf_counter() - start))
 
 
 # The method names are the protocol's (CamelCase), as the generated base class declares them.
@@ -218,7 +198,9 @@ class InferenceServicer(service_pb2_grpc.GRPCInferenceServiceServicer):
                 versions=[session.info.version],
                 platform=v2.PLATFORM,
                 inputs=tensor_metadata(v2.INPUTS),
-                outputs=tensor_metadata(v2.OUTPUTS),
+                outputs=tensor_metadata(
+                    [*v2.OUTPUTS, *([v2.UNCERTAINTY_OUTPUT] if session.has_uncertainty else [])]
+                ),
             )
 
         return await self._answer("ModelMetadata", context, metadata)
@@ -241,10 +223,10 @@ class InferenceServicer(service_pb2_grpc.GRPCInferenceServiceServicer):
         async with state.limiter.admit():
             job = partial(process, request, session, settings.max_pixels, settings.max_output_bytes)
             result = await state.limiter.run(job, gone)
-        answer = result.value
-        state.metrics.inference_latency.observe(answer.inference_s)
-        state.metrics.observe_stages(answer.decode_s, answer.inference_s, answer.encode_s)
-        return answer.response
+        response, timings = result.value.response, result.value.timings
+        state.metrics.inference_latency.observe(timings.inference_s)
+        state.metrics.observe_stages(timings.decode_s, timings.inference_s, timings.encode_s)
+        return response
 
 
 async def start_grpc_server(state: ServiceState) -> grpc.aio.Server:

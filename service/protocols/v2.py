@@ -23,15 +23,28 @@ import json
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import numpy as np
 from pydantic import BaseModel, Field, ValidationError
 
 from service.errors import BadRequestError, ImageTooLargeError, ImageTooSmallError, ServiceError
-from service.maps.codec import MIN_SIDE_PX
-from service.maps.pipeline import decode
+from service.maps.codec import MIN_SIDE_PX, OutputFormat
+from service.maps.pipeline import (
+    Camera,
+    Decoded,
+    MapRequest,
+    Prediction,
+    answer_warning,
+    check_uncertainty,
+    decode,
+    predict,
+    quantity_map,
+)
 from service.maps.quantity import DISPARITY_QUANTITIES, Quantity
+
+if TYPE_CHECKING:  # the session is only passed through: this module stays importable without onnxruntime
+    from service.engine.session import DepthSession
 
 MODEL_NAME = "monoresmatch"
 PLATFORM = "onnxruntime_onnx"
@@ -349,3 +362,48 @@ def encode_response(
     return EncodedResponse(
         b"".join([header, *binary]), "application/octet-stream", {HEADER_LENGTH: str(len(header))}
     )
+
+
+def response_parameters(prediction: Prediction, metric: bool) -> dict[str, ParameterValue]:
+    """What /v1 says in its X-MRM-* headers: focal length (and its source) and baseline used, the aspect
+    stretch, the model, the inference time, the warning."""
+    info = prediction.info
+    parameters: dict[str, ParameterValue] = {
+        "focal_px": prediction.focal.px,
+        "focal_source": prediction.focal.source.value,
+        "aspect_stretch": prediction.aspect_stretch,
+        "baseline_m": info.train_baseline_m,
+        "model_id": info.model_id,
+        "trained": info.trained,
+        "inference_ms": round(prediction.timings.inference_s * 1000, 1),
+    }
+    warning = answer_warning(prediction, metric)
+    if warning is not None:
+        parameters["warning"] = warning
+    return parameters
+
+
+@dataclass(frozen=True)
+class Outputs:
+    """The answer to a parsed request, for any transport to encode: each requested (output, (H, W) float32 map)
+    in request order, the response parameters, and the prediction (its `timings`: decode and inference)."""
+
+    maps: list[tuple[OutputRequest, np.ndarray]]
+    parameters: dict[str, ParameterValue]
+    prediction: Prediction
+
+
+def predict_outputs(parsed: ParsedRequest, decode_s: float, session: DepthSession) -> Outputs:
+    """Run the pipeline's predict step on a parsed request (blocking) and compute the outputs it names.
+
+    `decode_s`: the seconds parsing and decoding took. Raises UnsupportedParameterError for `uncertainty` from
+    a model without it.
+    """
+    quantities = [out.quantity for out in parsed.outputs]
+    if Quantity.UNCERTAINTY in quantities:
+        check_uncertainty(session)
+    decoded = Decoded(parsed.image, parsed.exif_focal_px, decode_s)
+    request = MapRequest(Quantity.DISPARITY, OutputFormat.NPY, Camera(focal_px=parsed.focal_px))
+    prediction = predict(session, decoded, request, with_uncertainty=Quantity.UNCERTAINTY in quantities)
+    maps = [(out, quantity_map(prediction, out.quantity)) for out in parsed.outputs]
+    return Outputs(maps, response_parameters(prediction, Quantity.DEPTH in quantities), prediction)

@@ -220,7 +220,9 @@ async def estimate_depth(
         job = _Job(map_request, settings.max_pixels)
         result = await limiter.run(partial(_process, data, job, session), request.is_disconnected)
     answer = result.value
-    metrics.inference_latency.observe(answer.rendered.timings.inference_s)
+    timings = answer.rendered.timings
+    metrics.inference_latency.observe(timings.inference_s)
+    metrics.observe_stages(timings.decode_s, timings.inference_s, timings.encode_s)
     headers = _response_headers(session.info, quantity, answer)
     encoded = answer.rendered.encoded
     return Response(encoded.body, media_type=encoded.media_type, headers=headers)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable, Coroutine
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 from typing import Any
 
@@ -34,19 +34,7 @@ from service.errors import (
 )
 from service.http.deps import ServiceState, get_session, get_state
 from service.http.handlers import CLIENT_CLOSED_REQUEST
-from service.maps.codec import OutputFormat
-from service.maps.pipeline import (
-    Camera,
-    Decoded,
-    MapRequest,
-    Prediction,
-    Timings,
-    answer_warning,
-    check_uncertainty,
-    predict,
-    quantity_map,
-)
-from service.maps.quantity import Quantity
+from service.maps.pipeline import Timings
 from service.protocols import v2
 
 PREFIX = "/v2"
@@ -227,25 +215,6 @@ _INFER_RESPONSES: dict[int | str, dict[str, Any]] = {
 }
 
 
-def _response_parameters(prediction: Prediction, metric: bool) -> dict[str, v2.ParameterValue]:
-    """What /v1 says in its X-MRM-* headers: focal length (and its source) and baseline used, the aspect
-    stretch, the model, the inference time, the warning."""
-    info = prediction.info
-    parameters: dict[str, v2.ParameterValue] = {
-        "focal_px": prediction.focal.px,
-        "focal_source": prediction.focal.source.value,
-        "aspect_stretch": prediction.aspect_stretch,
-        "baseline_m": info.train_baseline_m,
-        "model_id": info.model_id,
-        "trained": info.trained,
-        "inference_ms": round(prediction.timings.inference_s * 1000, 1),
-    }
-    warning = answer_warning(prediction, metric)
-    if warning is not None:
-        parameters["warning"] = warning
-    return parameters
-
-
 #: Bytes per value of a JSON-encoded float32 output ("-12.345678, "): the estimate the output cap is checked on.
 JSON_BYTES_PER_VALUE = 16
 
@@ -273,20 +242,17 @@ def _process(job: _Job, session: DepthSession) -> tuple[v2.EncodedResponse, Timi
     """Parse and decode, infer, encode (blocking; runs in the inference slot, as /v1's decode-infer-encode)."""
     start = time.perf_counter()
     parsed = v2.parse_request(job.body, job.header_length, max_pixels=job.max_pixels)
-    decoded = Decoded(parsed.image, parsed.exif_focal_px, time.perf_counter() - start)
+    decode_s = time.perf_counter() - start
     _check_output_size(parsed, job.max_output_bytes)
-    quantities = [out.quantity for out in parsed.outputs]
-    if Quantity.UNCERTAINTY in quantities:
-        check_uncertainty(session)
-    request = MapRequest(Quantity.DISPARITY, OutputFormat.NPY, Camera(focal_px=parsed.focal_px))
-    prediction = predict(session, decoded, request, with_uncertainty=Quantity.UNCERTAINTY in quantities)
+    outputs = v2.predict_outputs(parsed, decode_s, session)
+    start = time.perf_counter()
     encoded = v2.encode_response(
-        [(out, quantity_map(prediction, out.quantity)) for out in parsed.outputs],
-        model_version=prediction.info.version,
+        outputs.maps,
+        model_version=outputs.prediction.info.version,
         request_id=parsed.request_id,
-        parameters=_response_parameters(prediction, Quantity.DEPTH in quantities),
+        parameters=outputs.parameters,
     )
-    return encoded, prediction.timings
+    return encoded, replace(outputs.prediction.timings, encode_s=time.perf_counter() - start)
 
 
 async def _infer(request: Request, model_name: str, model_version: str | None) -> Response:
@@ -303,6 +269,7 @@ async def _infer(request: Request, model_name: str, model_version: str | None) -
         result = await state.limiter.run(partial(_process, job, session), request.is_disconnected)
     encoded, timings = result.value
     state.metrics.inference_latency.observe(timings.inference_s)
+    state.metrics.observe_stages(timings.decode_s, timings.inference_s, timings.encode_s)
     return Response(encoded.body, media_type=encoded.media_type, headers=encoded.headers)
 
 

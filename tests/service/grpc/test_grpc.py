@@ -22,6 +22,7 @@ from tritonclient.utils import InferenceServerException
 
 from service.engine.session import DepthSession
 from service.http.app import load_configured_session
+from service.http.metrics import STAGES
 from service.settings import Settings
 from tests.conftest import KITTI_LEFT
 from tests.service.conftest import ServerProcess, free_port, ready_server
@@ -113,7 +114,7 @@ def test_infer_equals_rest_v2_on_the_same_image(
     client: tgrpc.InferenceServerClient, rest: thttp.InferenceServerClient, kitti_rgb: np.ndarray, kind: str
 ) -> None:
     data = kitti_rgb[None] if kind == "image" else np.array([_png(kitti_rgb)], dtype=object)
-    outputs = ["disparity", "depth"]
+    outputs = ["disparity", "depth", "uncertainty"]
     result = client.infer(
         MODEL,
         [_grpc_input(kind, data)],
@@ -250,3 +251,28 @@ def test_while_loading_ready_is_false_and_inference_unavailable(model_path: Path
             loading.set()
             assert wait_for(client.is_server_ready, 60)
         assert httpx.get(f"{live.base_url}/readyz").status_code == 200
+
+
+def test_rest_and_grpc_inferences_all_feed_the_queue_wait_and_stage_metrics(
+    client: tgrpc.InferenceServerClient,
+    rest: thttp.InferenceServerClient,
+    grpc_server: tuple[ServerProcess, str],
+    kitti_rgb: np.ndarray,
+) -> None:
+    base_url = grpc_server[0].base_url
+    names = ["mrm_queue_wait_seconds_count", *(f'mrm_stage_seconds_count{{stage="{s}"}}' for s in STAGES)]
+
+    def counts() -> list[float]:
+        text = httpx.get(f"{base_url}/metrics", timeout=10).text
+        return [metric_value(text, name) for name in names]
+
+    before = counts()
+    png = _png(kitti_rgb)
+    answer = httpx.post(
+        f"{base_url}/v1/depth", content=png, headers={"content-type": "image/png"}, timeout=60
+    )
+    assert answer.status_code == 200, answer.text
+    data = np.array([png], dtype=object)
+    rest.infer(MODEL, [_rest_input("image_bytes", data)])
+    client.infer(MODEL, [_grpc_input("image_bytes", data)])
+    assert [after - earlier for after, earlier in zip(counts(), before, strict=True)] == [3.0] * len(names)
