@@ -18,6 +18,7 @@ from pydantic import ValidationError
 from uvicorn.config import STARTUP_FAILURE
 
 from service.cli_common import OneLineArgumentParser, fail, setup_logging
+from service.grpc.server import check_port_free
 from service.http.app import create_app
 from service.http.server import install_resource_error_filter, uvicorn_config
 from service.logs import configure_logging
@@ -95,6 +96,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.getLogger().setLevel(settings.log_level.upper())
     configure_logging(settings.log_format)
     install_resource_error_filter()
+    if settings.grpc_port:
+        try:
+            check_port_free(settings.host, settings.grpc_port)
+        except OSError as exc:
+            fail(
+                PROG,
+                f"cannot serve gRPC on {settings.host}:{settings.grpc_port}: {exc.strerror}",
+                exit_code=1,
+            )
     server = uvicorn.Server(uvicorn_config(create_app(settings), settings))
     try:
         server.run()

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import socket
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, replace
@@ -239,6 +240,8 @@ async def start_grpc_server(state: ServiceState) -> grpc.aio.Server:
         options=[
             ("grpc.max_receive_message_length", settings.max_upload_bytes),
             ("grpc.max_send_message_length", settings.max_output_bytes + RESPONSE_OVERHEAD_BYTES),
+            # grpc's default SO_REUSEPORT would let a second server share a port that is in use, silently.
+            ("grpc.so_reuseport", 0),
         ],
         maximum_concurrent_rpcs=settings.max_concurrency + settings.queue_size + RPC_RESERVE,
     )
@@ -248,3 +251,15 @@ async def start_grpc_server(state: ServiceState) -> grpc.aio.Server:
     await server.start()
     log.info("gRPC (Open Inference Protocol) on %s", address)
     return server
+
+
+def check_port_free(host: str, port: int) -> None:
+    """Raise OSError when `host:port` cannot be bound now (in use, or not an address of this machine).
+
+    `mrm-serve` checks before it starts, so a taken gRPC port is a one-line error rather than a failed
+    startup with a traceback.
+    """
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        probe.bind((host, port))

@@ -6,6 +6,8 @@ Answers are compared with REST v2's (`tritonclient.http`) from the same process:
 from __future__ import annotations
 
 import io
+import socket
+import subprocess
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -25,7 +27,7 @@ from service.http.app import load_configured_session
 from service.http.metrics import STAGES
 from service.settings import Settings
 from tests.conftest import KITTI_LEFT
-from tests.service.conftest import ServerProcess, free_port, ready_server
+from tests.service.conftest import SERVE, ServerProcess, free_port, ready_server
 from tests.service.live import Gate, live_app, metric_value, model_settings, wait_for
 
 MODEL = "monoresmatch"
@@ -276,3 +278,20 @@ def test_rest_and_grpc_inferences_all_feed_the_queue_wait_and_stage_metrics(
     rest.infer(MODEL, [_rest_input("image_bytes", data)])
     client.infer(MODEL, [_grpc_input("image_bytes", data)])
     assert [after - earlier for after, earlier in zip(counts(), before, strict=True)] == [3.0] * len(names)
+
+
+def test_a_grpc_port_in_use_is_a_one_line_error(tmp_path: Path, model_path: Path) -> None:
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        done = subprocess.run(
+            [str(SERVE), "--model", str(model_path), "--port", str(free_port()), "--grpc-port", str(port)],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            cwd=tmp_path,
+        )
+    assert done.returncode == 1, done
+    (line,) = done.stderr.strip().splitlines()
+    assert line.startswith(f"mrm-serve: error: cannot serve gRPC on 127.0.0.1:{port}") and "in use" in line
