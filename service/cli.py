@@ -18,6 +18,7 @@ from pydantic import ValidationError
 from uvicorn.config import STARTUP_FAILURE
 
 from service.cli_common import OneLineArgumentParser, fail, setup_logging
+from service.grpc.server import check_port_free
 from service.http.app import create_app
 from service.http.server import install_resource_error_filter, uvicorn_config
 from service.logs import configure_logging
@@ -30,6 +31,7 @@ _FLAGS: dict[str, tuple[str, type, str]] = {
     "--model": ("model_path", Path, "ONNX model (MRM_MODEL_PATH; default /models/monoresmatch.onnx)"),
     "--host": ("host", str, "bind address (MRM_HOST; default 127.0.0.1)"),
     "--port": ("port", int, "bind port (MRM_PORT; default 8000)"),
+    "--grpc-port": ("grpc_port", int, "Open Inference Protocol gRPC port, 0 = none (MRM_GRPC_PORT; 0)"),
     "--threads": ("threads", int, "onnxruntime threads, 0 = all available cores (MRM_THREADS)"),
     "--max-upload-bytes": ("max_upload_bytes", int, "largest request body (MRM_MAX_UPLOAD_BYTES; 20 MiB)"),
     "--max-pixels": ("max_pixels", int, "largest image, width x height (MRM_MAX_PIXELS; 12000000)"),
@@ -94,6 +96,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.getLogger().setLevel(settings.log_level.upper())
     configure_logging(settings.log_format)
     install_resource_error_filter()
+    if settings.grpc_port:
+        try:
+            check_port_free(settings.host, settings.grpc_port)
+        except OSError as exc:
+            fail(
+                PROG,
+                f"cannot serve gRPC on {settings.host}:{settings.grpc_port}: {exc.strerror}",
+                exit_code=1,
+            )
     server = uvicorn.Server(uvicorn_config(create_app(settings), settings))
     try:
         server.run()

@@ -23,14 +23,28 @@ import json
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import numpy as np
 from pydantic import BaseModel, Field, ValidationError
 
 from service.errors import BadRequestError, ImageTooLargeError, ImageTooSmallError, ServiceError
-from service.maps.codec import MIN_SIDE_PX, decode_image
+from service.maps.codec import MIN_SIDE_PX, OutputFormat
+from service.maps.pipeline import (
+    Camera,
+    Decoded,
+    MapRequest,
+    Prediction,
+    answer_warning,
+    check_uncertainty,
+    decode,
+    predict,
+    quantity_map,
+)
 from service.maps.quantity import DISPARITY_QUANTITIES, Quantity
+
+if TYPE_CHECKING:  # the session is only passed through: this module stays importable without onnxruntime
+    from service.engine.session import DepthSession
 
 MODEL_NAME = "monoresmatch"
 PLATFORM = "onnxruntime_onnx"
@@ -119,6 +133,10 @@ INPUTS = (
 OUTPUTS = tuple(
     MetadataTensor(name=q.value, datatype="FP32", shape=[1, -1, -1]) for q in DISPARITY_QUANTITIES
 )
+#: The third output, of models exported with flip only.
+UNCERTAINTY_OUTPUT = MetadataTensor(name=Quantity.UNCERTAINTY.value, datatype="FP32", shape=[1, -1, -1])
+#: What the `outputs` and the `quantity` parameter may name.
+OUTPUT_QUANTITIES = tuple(Quantity)
 
 
 @dataclass(frozen=True)
@@ -131,12 +149,14 @@ class OutputRequest:
 
 @dataclass(frozen=True)
 class ParsedRequest:
-    """What an inference request asks for: the (H, W, 3) uint8 RGB image, outputs, focal length, its id."""
+    """What an inference request asks for: the (H, W, 3) uint8 RGB image, outputs, focal length, its id, and
+    the focal an encoded image's EXIF gives (None: none usable, or a raw tensor)."""
 
     image: np.ndarray
     outputs: tuple[OutputRequest, ...]
     focal_px: float | None
     request_id: str | None
+    exif_focal_px: float | None = None
 
 
 def _one_line(exc: ValidationError) -> str:
@@ -253,9 +273,9 @@ def _encoded_image(tensor: RequestInput, raw: bytes | None) -> bytes:
 
 def _quantity(parameters: dict[str, ParameterValue]) -> Quantity:
     value = parameters.get("quantity", Quantity.DISPARITY.value)
-    if isinstance(value, str) and value in {q.value for q in DISPARITY_QUANTITIES}:
+    if isinstance(value, str) and value in {q.value for q in OUTPUT_QUANTITIES}:
         return Quantity(value)
-    choices = ", ".join(q.value for q in DISPARITY_QUANTITIES)
+    choices = ", ".join(q.value for q in OUTPUT_QUANTITIES)
     raise TensorError(f"parameter quantity={value!r} is not one of {choices}")
 
 
@@ -274,8 +294,8 @@ def _outputs(request: InferenceRequest) -> tuple[OutputRequest, ...]:
         return (OutputRequest(_quantity(request.parameters), default_binary),)
     chosen = []
     for output in request.outputs:
-        if output.name not in {q.value for q in DISPARITY_QUANTITIES}:
-            names = ", ".join(repr(q.value) for q in DISPARITY_QUANTITIES)
+        if output.name not in {q.value for q in OUTPUT_QUANTITIES}:
+            names = ", ".join(repr(q.value) for q in OUTPUT_QUANTITIES)
             raise TensorError(f"unknown output {output.name!r}: the model gives {names}")
         chosen.append(
             OutputRequest(Quantity(output.name), output.parameters.get("binary_data", default_binary) is True)
@@ -295,10 +315,9 @@ def parse_request(body: bytes, header_length: str | None, *, max_pixels: int) ->
     outputs = _outputs(request)
     focal_px = _focal_px(request.parameters)
     if tensor.name == IMAGE_INPUT:
-        image = _raw_image(tensor, raw, max_pixels)
-    else:
-        image = decode_image(_encoded_image(tensor, raw), max_pixels=max_pixels)
-    return ParsedRequest(image, outputs, focal_px, request.id)
+        return ParsedRequest(_raw_image(tensor, raw, max_pixels), outputs, focal_px, request.id)
+    decoded = decode(_encoded_image(tensor, raw), max_pixels=max_pixels)
+    return ParsedRequest(decoded.image, outputs, focal_px, request.id, decoded.exif_focal_px)
 
 
 @dataclass(frozen=True)
@@ -343,3 +362,48 @@ def encode_response(
     return EncodedResponse(
         b"".join([header, *binary]), "application/octet-stream", {HEADER_LENGTH: str(len(header))}
     )
+
+
+def response_parameters(prediction: Prediction, metric: bool) -> dict[str, ParameterValue]:
+    """What /v1 says in its X-MRM-* headers: focal length (and its source) and baseline used, the aspect
+    stretch, the model, the inference time, the warning."""
+    info = prediction.info
+    parameters: dict[str, ParameterValue] = {
+        "focal_px": prediction.focal.px,
+        "focal_source": prediction.focal.source.value,
+        "aspect_stretch": prediction.aspect_stretch,
+        "baseline_m": info.train_baseline_m,
+        "model_id": info.model_id,
+        "trained": info.trained,
+        "inference_ms": round(prediction.timings.inference_s * 1000, 1),
+    }
+    warning = answer_warning(prediction, metric)
+    if warning is not None:
+        parameters["warning"] = warning
+    return parameters
+
+
+@dataclass(frozen=True)
+class Outputs:
+    """The answer to a parsed request, for any transport to encode: each requested (output, (H, W) float32 map)
+    in request order, the response parameters, and the prediction (its `timings`: decode and inference)."""
+
+    maps: list[tuple[OutputRequest, np.ndarray]]
+    parameters: dict[str, ParameterValue]
+    prediction: Prediction
+
+
+def predict_outputs(parsed: ParsedRequest, decode_s: float, session: DepthSession) -> Outputs:
+    """Run the pipeline's predict step on a parsed request (blocking) and compute the outputs it names.
+
+    `decode_s`: the seconds parsing and decoding took. Raises UnsupportedParameterError for `uncertainty` from
+    a model without it.
+    """
+    quantities = [out.quantity for out in parsed.outputs]
+    if Quantity.UNCERTAINTY in quantities:
+        check_uncertainty(session)
+    decoded = Decoded(parsed.image, parsed.exif_focal_px, decode_s)
+    request = MapRequest(Quantity.DISPARITY, OutputFormat.NPY, Camera(focal_px=parsed.focal_px))
+    prediction = predict(session, decoded, request, with_uncertainty=Quantity.UNCERTAINTY in quantities)
+    maps = [(out, quantity_map(prediction, out.quantity)) for out in parsed.outputs]
+    return Outputs(maps, response_parameters(prediction, Quantity.DEPTH in quantities), prediction)

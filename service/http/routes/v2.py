@@ -12,17 +12,16 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable, Coroutine
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 from typing import Any
 
-import numpy as np
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.engine.session import DepthSession, ModelInfo
+from service.engine.session import DepthSession
 from service.errors import (
     BodyTimeoutError,
     BodyTooLargeError,
@@ -35,7 +34,7 @@ from service.errors import (
 )
 from service.http.deps import ServiceState, get_session, get_state
 from service.http.handlers import CLIENT_CLOSED_REQUEST
-from service.maps.quantity import default_focal_px, to_quantity
+from service.maps.pipeline import Timings
 from service.protocols import v2
 
 PREFIX = "/v2"
@@ -154,7 +153,7 @@ def _metadata(session: DepthSession) -> v2.ModelMetadata:
         versions=[session.info.version],
         platform=v2.PLATFORM,
         inputs=list(v2.INPUTS),
-        outputs=list(v2.OUTPUTS),
+        outputs=[*v2.OUTPUTS, *([v2.UNCERTAINTY_OUTPUT] if session.has_uncertainty else [])],
     )
 
 
@@ -216,26 +215,6 @@ _INFER_RESPONSES: dict[int | str, dict[str, Any]] = {
 }
 
 
-def _maps(
-    disp_px: np.ndarray, parsed: v2.ParsedRequest, focal_px: float, baseline_m: float
-) -> list[tuple[v2.OutputRequest, np.ndarray]]:
-    return [(out, to_quantity(disp_px, out.quantity, focal_px, baseline_m)) for out in parsed.outputs]
-
-
-def _response_parameters(info: ModelInfo, focal_px: float, run_s: float) -> dict[str, v2.ParameterValue]:
-    """What /v1 says in its X-MRM-* headers: focal length and baseline used, the model, the inference time."""
-    parameters: dict[str, v2.ParameterValue] = {
-        "focal_px": focal_px,
-        "baseline_m": info.train_baseline_m,
-        "model_id": info.model_id,
-        "trained": info.trained,
-        "inference_ms": round(run_s * 1000, 1),
-    }
-    if info.warning is not None:
-        parameters["warning"] = info.warning
-    return parameters
-
-
 #: Bytes per value of a JSON-encoded float32 output ("-12.345678, "): the estimate the output cap is checked on.
 JSON_BYTES_PER_VALUE = 16
 
@@ -259,25 +238,21 @@ def _check_output_size(parsed: v2.ParsedRequest, max_output_bytes: int) -> None:
         )
 
 
-def _process(job: _Job, session: DepthSession) -> tuple[v2.EncodedResponse, float]:
+def _process(job: _Job, session: DepthSession) -> tuple[v2.EncodedResponse, Timings]:
     """Parse and decode, infer, encode (blocking; runs in the inference slot, as /v1's decode-infer-encode)."""
-    parsed = v2.parse_request(job.body, job.header_length, max_pixels=job.max_pixels)
-    _check_output_size(parsed, job.max_output_bytes)
     start = time.perf_counter()
-    disp_px = session.predict(parsed.image)
-    run_s = time.perf_counter() - start
-    info = session.info
-    width = parsed.image.shape[1]
-    focal = (
-        parsed.focal_px if parsed.focal_px is not None else default_focal_px(info.train_focal_ratio, width)
-    )
+    parsed = v2.parse_request(job.body, job.header_length, max_pixels=job.max_pixels)
+    decode_s = time.perf_counter() - start
+    _check_output_size(parsed, job.max_output_bytes)
+    outputs = v2.predict_outputs(parsed, decode_s, session)
+    start = time.perf_counter()
     encoded = v2.encode_response(
-        _maps(disp_px, parsed, focal, info.train_baseline_m),
-        model_version=info.version,
+        outputs.maps,
+        model_version=outputs.prediction.info.version,
         request_id=parsed.request_id,
-        parameters=_response_parameters(info, focal, run_s),
+        parameters=outputs.parameters,
     )
-    return encoded, run_s
+    return encoded, replace(outputs.prediction.timings, encode_s=time.perf_counter() - start)
 
 
 async def _infer(request: Request, model_name: str, model_version: str | None) -> Response:
@@ -292,8 +267,9 @@ async def _infer(request: Request, model_name: str, model_version: str | None) -
             settings.max_output_bytes,
         )
         result = await state.limiter.run(partial(_process, job, session), request.is_disconnected)
-    encoded, run_s = result.value
-    state.metrics.inference_latency.observe(run_s)
+    encoded, timings = result.value
+    state.metrics.inference_latency.observe(timings.inference_s)
+    state.metrics.observe_stages(timings.decode_s, timings.inference_s, timings.encode_s)
     return Response(encoded.body, media_type=encoded.media_type, headers=encoded.headers)
 
 
