@@ -19,6 +19,7 @@ from PIL import Image, ImageOps, UnidentifiedImageError
 from service.errors import (
     CorruptImageError,
     EmptyImageError,
+    ImageError,
     ImageTooLargeError,
     ImageTooSmallError,
     UnsupportedImageError,
@@ -120,16 +121,36 @@ def _open_checked(data: bytes, max_pixels: int, min_side_px: int) -> Image.Image
         ) from exc
     except Exception as exc:  # a plugin that recognised its magic bytes and then hit a broken header
         raise CorruptImageError("corrupt image header") from exc
-    width, height = image.size
-    if width * height > max_pixels:
+    try:
+        check_size(*image.size, max_pixels=max_pixels, min_side_px=min_side_px)
+    except ImageError:
         image.close()
+        raise
+    return image
+
+
+def check_size(width: int, height: int, *, max_pixels: int, min_side_px: int = MIN_SIDE_PX) -> None:
+    """ImageTooLargeError over `max_pixels`, ImageTooSmallError for a side under `min_side_px`."""
+    if width * height > max_pixels:
         raise ImageTooLargeError(
             f"image of {width}x{height} = {width * height} pixels exceeds max_pixels={max_pixels}"
         )
     if min(width, height) < min_side_px:
-        image.close()
         raise ImageTooSmallError(f"image of {width}x{height}: each side must be at least {min_side_px} px")
-    return image
+
+
+def pillow_image_and_tags(
+    image: Image.Image, *, max_pixels: int, min_side_px: int = MIN_SIDE_PX
+) -> tuple[np.ndarray, FocalTags]:
+    """`decode_image_and_tags` for an image Pillow already opened (left as it is: the orientation is applied
+    to a copy)."""
+    check_size(*image.size, max_pixels=max_pixels, min_side_px=min_side_px)
+    tags = read_focal_tags(image)
+    try:
+        shown = ImageOps.exif_transpose(image)
+    except Exception as exc:  # Pillow's decoders raise many types on truncated or fuzzed data
+        raise CorruptImageError(f"corrupt or truncated {image.format or 'Pillow'} image") from exc
+    return _to_rgb(shown), tags
 
 
 def _to_rgb(image: Image.Image) -> np.ndarray:
@@ -152,11 +173,11 @@ def encode_map(
     values: np.ndarray,
     fmt: OutputFormat,
     quantity: Quantity,
-    summary: Mapping[str, float | None] | None = None,
+    summary: Mapping[str, float | str | None] | None = None,
 ) -> EncodedMap:
     """Encode an (H, W) float map of `quantity` (non-positive or non-finite = invalid) as `fmt`.
 
-    `summary`: extra top-level fields of the JSON format (ignored by the others). ValueError for `PLY`.
+    `summary`: extra top-level fields of the JSON format (ignored by the others), e.g. the focal and its source. ValueError for `PLY`.
     """
     if values.ndim != 2:
         raise ValueError(f"expected an (H, W) map, got shape {values.shape}")
@@ -203,7 +224,7 @@ def map_stats(values: np.ndarray) -> dict[str, float | None]:
 
 
 def encode_json(
-    values: np.ndarray, quantity: Quantity, summary: Mapping[str, float | None] | None = None
+    values: np.ndarray, quantity: Quantity, summary: Mapping[str, float | str | None] | None = None
 ) -> bytes:
     """JSON: quantity, unit, shape, stats, the `summary` fields (e.g. `uncertainty_px_mean`), and the data as
     base64 little-endian float32, row-major (H, W).

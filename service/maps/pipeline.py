@@ -25,10 +25,17 @@ from enum import Enum
 from typing import TYPE_CHECKING
 
 import numpy as np
+from PIL import Image
 
 from service.contract import ModelInfo
 from service.errors import UnsupportedParameterError
-from service.maps.codec import EncodedMap, OutputFormat, decode_image_and_tags, encode_map
+from service.maps.codec import (
+    EncodedMap,
+    OutputFormat,
+    decode_image_and_tags,
+    encode_map,
+    pillow_image_and_tags,
+)
 from service.maps.exif import focal_px_from_tags
 from service.maps.pointcloud import (
     DEFAULT_MAX_DEPTH_M,
@@ -147,6 +154,14 @@ def decode(data: bytes, *, max_pixels: int) -> Decoded:
     image, tags = decode_image_and_tags(data, max_pixels=max_pixels)
     height, width = image.shape[:2]
     return Decoded(image, focal_px_from_tags(tags, width, height), time.perf_counter() - start)
+
+
+def decode_pillow(image: Image.Image, *, max_pixels: int) -> Decoded:
+    """`decode` for an image Pillow already opened (the Python API's input): the same checks and focal."""
+    start = time.perf_counter()
+    rgb, tags = pillow_image_and_tags(image, max_pixels=max_pixels)
+    height, width = rgb.shape[:2]
+    return Decoded(rgb, focal_px_from_tags(tags, width, height), time.perf_counter() - start)
 
 
 def resolve_focal(requested_px: float | None, exif_px: float | None, info: ModelInfo, width: int) -> Focal:
@@ -281,6 +296,19 @@ def quantity_map(prediction: Prediction, quantity: Quantity) -> np.ndarray:
     )
 
 
+def _json_fields(prediction: Prediction) -> dict[str, float | str | None]:
+    """The JSON format's fields beside the map: the focal used, its source, the aspect stretch and, where the
+    prediction has it, the uncertainty's mean."""
+    fields: dict[str, float | str | None] = {
+        "focal_px": prediction.focal.px,
+        "focal_source": prediction.focal.source.value,
+        "aspect_stretch": prediction.aspect_stretch,
+    }
+    if prediction.uncertainty_px is not None:
+        fields.update(uncertainty_summary(prediction.uncertainty_px))
+    return fields
+
+
 def render(prediction: Prediction, request: MapRequest) -> Rendered:
     """Encode the answer to `request` (the prediction must hold the uncertainty when it asks for it:
     ValueError otherwise)."""
@@ -294,10 +322,7 @@ def render(prediction: Prediction, request: MapRequest) -> Rendered:
         points = len(vertices)
     else:
         values = quantity_map(prediction, request.quantity)
-        summary = (
-            uncertainty_summary(prediction.uncertainty_px) if prediction.uncertainty_px is not None else None
-        )
-        encoded = encode_map(values, request.fmt, request.quantity, summary)
+        encoded = encode_map(values, request.fmt, request.quantity, _json_fields(prediction))
     timings = replace(prediction.timings, encode_s=time.perf_counter() - start)
     warning = answer_warning(prediction, request.metric)
     return Rendered(encoded, focal.px, focal.source, prediction.aspect_stretch, warning, timings, points)

@@ -17,6 +17,7 @@ import os
 import sys
 import tempfile
 import time
+from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from functools import partial
@@ -28,11 +29,11 @@ from service.cli_common import OneLineArgumentParser, fail, setup_logging
 from service.engine.session import DepthSession, SessionConfig, load_session
 from service.errors import ImageError, ModelLoadError, UnsupportedParameterError
 from service.maps.codec import OutputFormat
-from service.maps.pipeline import Camera, MapRequest, check_request, decode, predict, render
+from service.maps.pipeline import Camera, MapRequest, Rendered, check_request, decode, predict, render
 from service.maps.pointcloud import DEFAULT_MAX_DEPTH_M, Intrinsics, check_camera
 from service.maps.quantity import Quantity
 from service.offline.throughput import ordered_map
-from service.offline.video import VIDEO_SUFFIXES, is_video, video_to_mp4, video_to_npy
+from service.offline.video import VIDEO_SUFFIXES, VideoSummary, is_video, video_to_mp4, video_to_npy
 from service.settings import PROVIDERS, Settings
 
 PROG = "mrm-predict"
@@ -150,30 +151,31 @@ def write_atomically(path: Path, data: bytes) -> None:
         raise
 
 
-def predict_file(session: DepthSession, source: Path, options: PredictOptions) -> tuple[bytes, str]:
-    """Decode -> predict -> encode one file: (encoded bytes, extension). Raises ImageError, OSError."""
+def predict_file(session: DepthSession, source: Path, options: PredictOptions) -> Rendered:
+    """Decode -> predict -> encode one file (`service.maps.pipeline`). Raises ImageError, OSError."""
     decoded = decode(source.read_bytes(), max_pixels=options.max_pixels)
-    encoded = render(predict(session, decoded, options.request), options.request).encoded
-    return encoded.body, encoded.extension
+    return render(predict(session, decoded, options.request), options.request)
 
 
-def predict_video(session: DepthSession, source: Path, output_dir: Path, options: PredictOptions) -> str:
-    """A video into output_dir (`service.offline.video`); returns the name written. Raises ImageError, OSError."""
+def predict_video(
+    session: DepthSession, source: Path, output_dir: Path, options: PredictOptions
+) -> tuple[str, VideoSummary]:
+    """A video into output_dir (`service.offline.video`): (the name written, what it gave). Raises ImageError,
+    OSError."""
     request = options.request
     if options.mp4:
         name = f"{source.stem}_{request.quantity.value}.mp4"
-        video_to_mp4(session, source, output_dir / name, request, options.max_pixels)
-        return name
+        return name, video_to_mp4(session, source, output_dir / name, request, options.max_pixels)
     if request.fmt is not OutputFormat.NPY:
         raise ImageError(f"a video takes --format {MP4} or npy, not {request.fmt.value}")
-    video_to_npy(session, source, output_dir / source.stem, request, options.max_pixels)
-    return source.stem
+    return source.stem, video_to_npy(session, source, output_dir / source.stem, request, options.max_pixels)
 
 
 def _predict_source(
     session: DepthSession, options: PredictOptions, output_dir: Path, source: Path
-) -> tuple[bytes, str] | str:
-    """An image's encoded (body, extension), or the name a video was written under. Raises ImageError, OSError."""
+) -> Rendered | tuple[str, VideoSummary]:
+    """An image's rendered answer, or the name a video was written under and its summary. Raises ImageError,
+    OSError."""
     if is_video(source):
         return predict_video(session, source, output_dir, options)
     if options.mp4:
@@ -182,11 +184,17 @@ def _predict_source(
 
 
 def run(
-    session: DepthSession, sources: Sequence[Path], output_dir: Path, options: PredictOptions, jobs: int = 1
+    session: DepthSession,
+    sources: Sequence[Path],
+    output_dir: Path,
+    options: PredictOptions,
+    jobs: int = 1,
+    focal_sources: Counter[str] | None = None,
 ) -> int:
     """Predict every source into output_dir, `jobs` files at once (`service.offline.throughput`); returns the number
-    of failures (each reported on stderr)."""
+    of failures (each reported on stderr). `focal_sources` counts where each written map's focal came from."""
     failures = 0
+    focal_sources = Counter() if focal_sources is None else focal_sources
     written: dict[str, Path] = {}
     outcomes = ordered_map(
         partial(_predict_source, session, options, output_dir), sources, jobs, (ImageError, OSError)
@@ -196,11 +204,13 @@ def run(
             failures += 1
             tqdm.write(f"{PROG}: skipped {source}: {getattr(outcome, 'detail', outcome)}", file=sys.stderr)
             continue
-        if isinstance(outcome, str):  # a video, already written
-            written[outcome] = source
+        if isinstance(outcome, tuple):  # a video, already written
+            video_name, summary = outcome
+            written[video_name] = source
+            focal_sources[summary.focal_source.value] += 1
+            tqdm.write(f"{PROG}: {source} -> {video_name}: {summary.note()}", file=sys.stderr)
             continue
-        body, extension = outcome
-        name = output_name(source, options, extension)
+        name = output_name(source, options, outcome.encoded.extension)
         if name in written:
             failures += 1
             tqdm.write(
@@ -208,8 +218,9 @@ def run(
                 file=sys.stderr,
             )
             continue
-        write_atomically(output_dir / name, body)
+        write_atomically(output_dir / name, outcome.encoded.body)
         written[name] = source
+        focal_sources[outcome.focal_source.value] += 1
     return failures
 
 
@@ -228,6 +239,14 @@ def _map_request(args: argparse.Namespace) -> MapRequest:
     if fmt is OutputFormat.PLY and quantity is Quantity.UNCERTAINTY:
         fail(PROG, "--format ply takes --quantity disparity or depth, not uncertainty", exit_code=2)
     return MapRequest(quantity, fmt, camera)
+
+
+def focal_note(focal_sources: Counter[str]) -> str:
+    """` (focal: 2 exif, 1 assumed)`, with a leading space: where the focal of the written maps came from."""
+    if not focal_sources:
+        return ""
+    counts = ", ".join(f"{count} {source}" for source, count in sorted(focal_sources.items()))
+    return f" (focal: {counts})"
 
 
 def throughput_note(images: int, seconds: float) -> str:
@@ -258,9 +277,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as exc:
         fail(PROG, f"cannot create {args.output_dir}: {exc}")
     start = time.perf_counter()
-    failed = run(session, sources, args.output_dir, options, args.jobs)
+    focal_sources: Counter[str] = Counter()
+    failed = run(session, sources, args.output_dir, options, args.jobs, focal_sources)
     sys.stderr.write(
         f"{PROG}: wrote {len(sources) - failed} of {len(sources)} maps to {args.output_dir}"
-        f"{throughput_note(len(sources), time.perf_counter() - start)}\n"
+        f"{focal_note(focal_sources)}{throughput_note(len(sources), time.perf_counter() - start)}\n"
     )
     return 1 if failed or unmatched else 0

@@ -1,8 +1,13 @@
 """Video input of `mrm-predict`: every frame through the model, out as a side-by-side video or one `.npy` each.
 
 - mp4: `OUTPUT_DIR/<stem>_<quantity>.mp4` (MPEG-4 Part 2, fourcc `mp4v`), the input frame on the left and the
-  magma-coloured map on the right: 2W x H at the input's frame rate. Each frame is coloured over its own
-  min..max (a preview, like `format=colormap`).
+  magma-coloured map on the right: 2W x H at the input's frame rate. The whole clip is coloured over one range,
+  the min..max of its valid values over every frame, so a colour means the same depth from the first frame to
+  the last (a per-frame range makes a static scene flicker whenever a near object enters). Why a first pass
+  and not a running range: a range that only widens changes the colours of the first frames once it does; the
+  first pass stores the maps (float32, in a temporary file beside the output, as large as the npy output would
+  be) and the second reads the frames again, so the model runs once per frame. The range is reported on
+  mrm-predict's line for the video.
 - npy: `OUTPUT_DIR/<stem>/000000.npy`, ... one float32 (H, W) map per frame.
 
 Nothing half-written: the video goes to a temporary file and the frames to a temporary folder in OUTPUT_DIR,
@@ -17,17 +22,18 @@ import shutil
 import sys
 import tempfile
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 from tqdm import tqdm
 
 from service.engine.session import DepthSession
 from service.errors import ImageError
-from service.maps.codec import colorize
-from service.maps.pipeline import MapRequest, predict, quantity_map, render
+from service.maps.codec import colorize, valid_range
+from service.maps.pipeline import FocalSource, MapRequest, predict, quantity_map, render
 
 VIDEO_SUFFIXES = frozenset({".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm"})
 MP4_FOURCC = "mp4v"
@@ -79,56 +85,119 @@ def _progress(source: Path, total: int | None) -> tqdm:
     return tqdm(total=total, desc=source.name, unit="frame", file=sys.stderr, leave=False)
 
 
-def video_to_mp4(
-    session: DepthSession, source: Path, output: Path, request: MapRequest, max_pixels: int
-) -> int:
-    """Write the side-by-side video of `source` to `output` (module docstring); returns the frame count."""
-    cv2 = import_cv2()
-    capture, fps, total = _open(cv2, source)
-    handle, tmp_name = tempfile.mkstemp(dir=output.parent, prefix=f".{output.stem}.", suffix=output.suffix)
-    os.close(handle)
-    writer = None
-    count = 0
+@dataclass(frozen=True)
+class VideoSummary:
+    """What a video gave: its frame count, the colour range of the mp4 (None for npy, or no valid value),
+    the unit of the map and where the focal came from."""
+
+    frames: int
+    focal_source: FocalSource
+    unit: str
+    value_range: tuple[float, float] | None = None
+
+    def note(self) -> str:
+        """`5 frames, colour range 1.52..27.1 px, focal assumed`: mrm-predict's line for the video."""
+        colour = ""
+        if self.value_range is not None:
+            low, high = self.value_range
+            colour = f", colour range {low:.4g}..{high:.4g} {self.unit}"
+        return f"{self.frames} frames{colour}, focal {self.focal_source.value}"
+
+
+def _widen(value_range: tuple[float, float] | None, values: np.ndarray) -> tuple[float, float] | None:
+    frame_range = valid_range(values)
+    if value_range is None or frame_range is None:
+        return value_range or frame_range
+    return min(value_range[0], frame_range[0]), max(value_range[1], frame_range[1])
+
+
+def _maps_pass(
+    session: DepthSession, cv2: ModuleType, source: Path, request: MapRequest, max_pixels: int, maps: BinaryIO
+) -> tuple[int, tuple[float, float] | None, FocalSource]:
+    """First pass: every frame's map appended to `maps` (float32, row-major); (frames, clip range, focal)."""
+    capture, _, total = _open(cv2, source)
+    count, value_range, focal_source = 0, None, FocalSource.ASSUMED
     try:
         with _progress(source, total) as bar:
             for rgb in _frames(cv2, capture, max_pixels):
-                height, width = rgb.shape[:2]
-                if writer is None:
-                    fourcc = cv2.VideoWriter_fourcc(*MP4_FOURCC)
-                    writer = cv2.VideoWriter(tmp_name, fourcc, fps, (2 * width, height))
-                    if not writer.isOpened():
-                        raise VideoError(f"OpenCV cannot write {MP4_FOURCC} video to {output.name}")
-                values = quantity_map(predict(session, rgb, request), request.quantity)
-                writer.write(np.concatenate([rgb, colorize(values)], axis=1)[..., ::-1])
+                prediction = predict(session, rgb, request)
+                values = np.ascontiguousarray(quantity_map(prediction, request.quantity), dtype=np.float32)
+                maps.write(values.tobytes())
+                value_range, focal_source = _widen(value_range, values), prediction.focal.source
                 count += 1
                 bar.update()
-        if writer is None:
-            raise VideoError(f"no frame could be decoded from {source.name}: corrupt or unsupported video")
-        writer.release()
-        os.replace(tmp_name, output)
+    finally:
+        capture.release()
+    if count == 0:
+        raise VideoError(f"no frame could be decoded from {source.name}: corrupt or unsupported video")
+    return count, value_range, focal_source
+
+
+def _write_pass(
+    cv2: ModuleType,
+    source: Path,
+    tmp_name: str,
+    maps: BinaryIO,
+    value_range: tuple[float, float] | None,
+    max_pixels: int,
+) -> None:
+    """Second pass: each frame again beside its stored map, coloured over the clip's range."""
+    capture, fps, _ = _open(cv2, source)
+    writer = None
+    try:
+        for rgb in _frames(cv2, capture, max_pixels):
+            height, width = rgb.shape[:2]
+            if writer is None:
+                writer = cv2.VideoWriter(
+                    tmp_name, cv2.VideoWriter_fourcc(*MP4_FOURCC), fps, (2 * width, height)
+                )
+                if not writer.isOpened():
+                    raise VideoError(f"OpenCV cannot write {MP4_FOURCC} video to {Path(tmp_name).name}")
+            data = maps.read(4 * height * width)
+            if len(data) != 4 * height * width:
+                break  # a frame the first pass could not decode: the video ends where the maps do
+            values = np.frombuffer(data, dtype=np.float32).reshape(height, width)
+            writer.write(np.concatenate([rgb, colorize(values, value_range)], axis=1)[..., ::-1])
     finally:
         capture.release()
         if writer is not None:
             writer.release()
+
+
+def video_to_mp4(
+    session: DepthSession, source: Path, output: Path, request: MapRequest, max_pixels: int
+) -> VideoSummary:
+    """Write the side-by-side video of `source` to `output` (module docstring)."""
+    cv2 = import_cv2()
+    handle, tmp_name = tempfile.mkstemp(dir=output.parent, prefix=f".{output.stem}.", suffix=output.suffix)
+    os.close(handle)
+    try:
+        with tempfile.TemporaryFile(dir=output.parent, prefix=f".{output.stem}.maps.") as maps:
+            count, value_range, focal_source = _maps_pass(session, cv2, source, request, max_pixels, maps)
+            maps.seek(0)
+            _write_pass(cv2, source, tmp_name, maps, value_range, max_pixels)
+        os.replace(tmp_name, output)
+    finally:
         Path(tmp_name).unlink(missing_ok=True)
-    return count
+    return VideoSummary(count, focal_source, request.quantity.unit, value_range)
 
 
 def video_to_npy(
     session: DepthSession, source: Path, folder: Path, request: MapRequest, max_pixels: int
-) -> int:
-    """Write one `.npy` per frame of `source` into the new folder `folder`; returns the frame count."""
+) -> VideoSummary:
+    """Write one `.npy` per frame of `source` into the new folder `folder`."""
     cv2 = import_cv2()
     if folder.exists():
         raise VideoError(f"{folder} already exists: remove it, or choose another --output-dir")
     capture, _, total = _open(cv2, source)
     tmp = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}."))
-    count = 0
+    count, focal_source = 0, FocalSource.ASSUMED
     try:
         with _progress(source, total) as bar:
             for rgb in _frames(cv2, capture, max_pixels):
-                body = render(predict(session, rgb, request), request).encoded.body
-                (tmp / f"{count:06d}.npy").write_bytes(body)
+                rendered = render(predict(session, rgb, request), request)
+                (tmp / f"{count:06d}.npy").write_bytes(rendered.encoded.body)
+                focal_source = rendered.focal_source
                 count += 1
                 bar.update()
         if count == 0:
@@ -137,4 +206,4 @@ def video_to_npy(
     finally:
         capture.release()
         shutil.rmtree(tmp, ignore_errors=True)
-    return count
+    return VideoSummary(count, focal_source, request.quantity.unit)

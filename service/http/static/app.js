@@ -138,6 +138,8 @@ async function estimate(image) {
     stats: doc.stats,
     values: decodeValues(doc.data_base64, doc.width * doc.height),
     focalPx: Number(header("Focal-Px")),
+    focalSource: header("Focal-Source") ?? doc.focal_source,
+    aspectStretch: header("Aspect-Stretch"),
     baselineM: Number(header("Baseline-M")),
     inferenceMs: header("Inference-Ms"),
     warning: header("Warning"),
@@ -321,6 +323,9 @@ async function process(image) {
   drawCloud(result, await imagePixels(image, result.width, result.height));
   $("inference-ms").textContent = result.inferenceMs ?? "–";
   $("image-size").textContent = `${result.width}×${result.height}`;
+  $("focal-used").textContent = formatValue(result.focalPx);
+  $("focal-source").textContent = result.focalSource ?? "–";
+  $("aspect-stretch").textContent = result.aspectStretch ?? "–";
   if (result.warning) showWarning(result.warning);
   $("result").hidden = false;
   renderCloud();
