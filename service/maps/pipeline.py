@@ -200,9 +200,10 @@ def aspect_warning(info: ModelInfo, width: int, height: int) -> str | None:
         return None
     net_h, net_w = suggested_net_size(info, width, height)
     return (
-        f"metric depth is unreliable at this aspect: the {info.net_width}x{info.net_height} network stretches "
-        f"this {width}x{height} image by {stretch:.3g} (width vs height); export the model at the camera's "
-        f"aspect (mrm-export --net-size {net_h}x{net_w}) or send images of {info.net_width}:{info.net_height}"
+        f"metric depth is unreliable at this aspect: the network input of {info.net_width}x{info.net_height} "
+        f"px stretches this {width}x{height} image by {stretch:.3g} (width vs height); export the model at the "
+        f"camera's aspect (mrm-export --net-size {net_h}x{net_w}, height x width) or send images of the "
+        f"network's aspect ({info.net_width}:{info.net_height})"
     )
 
 

@@ -7,8 +7,10 @@ HTTP-free and onnxruntime-free, like `service.maps.codec`. The model takes exact
   JSON its element is the file in base64 (a JSON string cannot carry arbitrary bytes: the KServe convention);
   as binary data it is the extension's BYTES layout, a 4-byte little-endian length and the bytes.
 
-Outputs, FP32 [1, H, W] in the input image's pixels: `disparity` (px) and `depth` (m, from `focal_px`). The
-request's `outputs` pick them; without `outputs` the `quantity` parameter does (default disparity). Tensor data
+Outputs, FP32 [1, H, W] in the input image's pixels: `disparity` (px), `depth` (m, from `focal_px`, else the
+encoded image's EXIF focal, else the assumed one: `service.maps.pipeline.resolve_focal`) and, from models
+exported with flip, `uncertainty` (px). The request's `outputs` pick them; without `outputs` the `quantity`
+parameter does (default disparity). Tensor data
 is JSON (`data`, flat or nested) or the binary tensor data extension: the JSON header is the first
 `Inference-Header-Content-Length` bytes of the body, each binary tensor's bytes follow in order
 (`binary_data_size`), little-endian, row-major. Outputs come back binary when asked (`binary_data` on an

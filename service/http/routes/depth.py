@@ -93,6 +93,13 @@ column u, row v (integer indices) with disparity d > 0:
 `baseline` is the model's training baseline (header `X-MRM-Baseline-M`). Defaults: fx = `focal_px` (itself
 the training focal ratio x width by default), fy = fx, cx = W / 2, cy = H / 2. Pixels with zero disparity or
 z > `max_depth` are left out; `X-MRM-Points` gives the number of points.
+
+Focal length: `focal_px` (`fx` for ply) when given, else the image's EXIF (`FocalLengthIn35mmFilm`, or
+`FocalLength` with `FocalPlaneXResolution`), else the training focal ratio x width; `X-MRM-Focal-Source` says
+which (`request`, `exif`, `assumed`) and JSON answers carry `focal_px` and `focal_source`. `X-MRM-Aspect-Stretch`
+(JSON: `aspect_stretch`) is (net_width / W) / (net_height / H), the stretch of the graph's resize; more than 10 %
+away from 1, depth and point clouds carry an `X-MRM-Warning` (beside the model's own, joined by "; "): export
+the model at the camera's aspect (`mrm-export --net-size`). See docs/camera.md.
 """
 
 
@@ -192,7 +199,7 @@ async def estimate_depth(
             gt=0,
             le=MAX_FOCAL_PX,
             allow_inf_nan=False,
-            description="focal length in pixels for depth; default: training focal ratio x width",
+            description="focal length in pixels for depth; default: the EXIF focal, else training ratio x width",
         ),
     ] = None,
     fx: Annotated[

@@ -209,7 +209,9 @@ _INFER_BODY = {
         "description": (
             f"an inference request: JSON, or JSON followed by binary tensors ({v2.HEADER_LENGTH} = the JSON's "
             f"length). Exactly one input: {v2.IMAGE_INPUT!r} UINT8 [1,H,W,3] RGB, or {v2.BYTES_INPUT!r} BYTES [1] "
-            "(an encoded image; base64 in JSON). Parameters: quantity (disparity|depth), focal_px."
+            "(an encoded image; base64 in JSON). Parameters: quantity (disparity|depth|uncertainty), focal_px. "
+            "The response's parameters: focal_px, focal_source (request|exif|assumed), aspect_stretch, baseline_m, "
+            "model_id, trained, inference_ms, warning."
         ),
         "content": {
             "application/json": {"schema": _inline_refs(v2.InferenceRequest.model_json_schema())},
@@ -308,7 +310,7 @@ async def _infer(request: Request, model_name: str, model_version: str | None) -
 
 @router.post(
     "/models/{model_name}/infer",
-    summary="Inference: disparity (px) or depth (m) from one image",
+    summary="Inference: disparity (px), depth (m) or uncertainty (px) from one image",
     response_class=Response,
     responses=_INFER_RESPONSES,
     openapi_extra=_INFER_BODY,
