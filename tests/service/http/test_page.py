@@ -294,3 +294,20 @@ def test_page_shows_the_servers_reason_for_a_bad_upload(
     assert tab.is_hidden("#result")
     # The browser's own network log line for the 415, and nothing else (no exception, no CSP violation).
     assert all("status of 415" in message for message in errors.messages), errors.messages
+
+
+def test_page_shows_the_focal_used_and_its_source(
+    page: tuple[Any, ConsoleErrors], server: ServerProcess
+) -> None:
+    tab, errors = page
+    _upload(tab)
+    assert tab.inner_text("#focal-source") == "assumed"  # a PNG without EXIF
+    assert float(tab.inner_text("#focal-used")) == pytest.approx(_json_map(server)["focal_px"], rel=1e-3)
+    assert float(tab.inner_text("#aspect-stretch")) == pytest.approx(
+        _json_map(server)["aspect_stretch"], rel=1e-5
+    )
+    tab.fill("#focal", "721.5")
+    tab.locator("#focal").dispatch_event("change")
+    tab.wait_for_selector("#focal-source:has-text('request')", timeout=TIMEOUT_MS)
+    assert float(tab.inner_text("#focal-used")) == pytest.approx(721.5, rel=1e-3)
+    assert errors.messages == []
