@@ -77,7 +77,9 @@ def build_parser() -> argparse.ArgumentParser:
         "ply: point cloud; mp4 (videos only): the input beside the colour-mapped map, 2W x H",
     )
     parser.add_argument(
-        "--focal-px", type=float, help="focal length for depth (default: training ratio x width)"
+        "--focal-px",
+        type=float,
+        help="focal length for depth (default: the EXIF focal, else training ratio x width)",
     )
     for name, default in (("fx", "--focal-px"), ("fy", "fx"), ("cx", "W / 2"), ("cy", "H / 2")):
         parser.add_argument(f"--{name}", type=float, help=f"ply: {name} in px (default {default})")

@@ -91,8 +91,8 @@ column u, row v (integer indices) with disparity d > 0:
     z = fx * baseline / d,   x = (u - cx) * z / fx,   y = (v - cy) * z / fy
 
 `baseline` is the model's training baseline (header `X-MRM-Baseline-M`). Defaults: fx = `focal_px` (itself
-the training focal ratio x width by default), fy = fx, cx = W / 2, cy = H / 2. Pixels with zero disparity or
-z > `max_depth` are left out; `X-MRM-Points` gives the number of points.
+the EXIF focal, else the training focal ratio x width, by default), fy = fx, cx = W / 2, cy = H / 2. Pixels
+with zero disparity or z > `max_depth` are left out; `X-MRM-Points` gives the number of points.
 
 Focal length: `focal_px` (`fx` for ply) when given, else the image's EXIF (`FocalLengthIn35mmFilm`, or
 `FocalLength` with `FocalPlaneXResolution`), else the training focal ratio x width; `X-MRM-Focal-Source` says
