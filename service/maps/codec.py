@@ -91,9 +91,9 @@ def decode_image_and_tags(
     """`decode_image`'s RGB array, and the lens tags of the file's EXIF (`service.maps.exif`), read before the
     orientation is applied (applying it drops the orientation tag). The same checks and errors."""
     with _open_checked(data, max_pixels, min_side_px) as image:
-        tags = read_focal_tags(image)
         try:
             image.load()
+            tags = read_focal_tags(image)  # after load: a PNG may keep its eXIf chunk after the pixels
             # in place: without an orientation tag, a copy would be made of the whole image for nothing
             ImageOps.exif_transpose(image, in_place=True)
         except Exception as exc:  # Pillow's decoders raise many types on truncated or fuzzed data

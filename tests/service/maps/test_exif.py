@@ -124,3 +124,14 @@ def test_the_accepted_range_is_0_2_to_20_times_the_longer_side() -> None:
 
     assert focal(200.0) == pytest.approx(200.0) and focal(20_000.0) == pytest.approx(20_000.0)
     assert focal(199.0) is None and focal(20_001.0) is None
+
+
+def test_a_png_with_an_exif_chunk_gives_its_focal_too() -> None:
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    exif.get_ifd(0x8769).update(F35)
+    buffer = io.BytesIO()
+    Image.fromarray(kitti_rgb()).save(buffer, format="PNG", exif=exif.tobytes())
+    decoded = decode(buffer.getvalue(), max_pixels=MAX_PIXELS)
+    assert decoded.image.shape == (1242, 375, 3)
+    assert decoded.exif_focal_px == pytest.approx(f35_px(28, 375, 1242))
