@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable, Coroutine
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 from typing import Any
 
@@ -280,15 +280,17 @@ def _process(job: _Job, session: DepthSession) -> tuple[v2.EncodedResponse, Timi
     quantities = [out.quantity for out in parsed.outputs]
     if Quantity.UNCERTAINTY in quantities:
         check_uncertainty(session)
+    # v2 encodes its own outputs (several per request): the pipeline's request carries only the camera
     request = MapRequest(Quantity.DISPARITY, OutputFormat.NPY, Camera(focal_px=parsed.focal_px))
     prediction = predict(session, decoded, request, with_uncertainty=Quantity.UNCERTAINTY in quantities)
+    encode_start = time.perf_counter()
     encoded = v2.encode_response(
         [(out, quantity_map(prediction, out.quantity)) for out in parsed.outputs],
         model_version=prediction.info.version,
         request_id=parsed.request_id,
         parameters=_response_parameters(prediction, Quantity.DEPTH in quantities),
     )
-    return encoded, prediction.timings
+    return encoded, replace(prediction.timings, encode_s=time.perf_counter() - encode_start)
 
 
 async def _infer(request: Request, model_name: str, model_version: str | None) -> Response:
