@@ -5,11 +5,24 @@ Each carries a one-line, user-facing `detail`. Codec errors (`ImageError`) are s
 
 from __future__ import annotations
 
+#: Characters of an error message a client is shown at most (/v1 `detail`, /v2 `error`); the rest is cut.
+MAX_DETAIL_CHARS = 500
+
+
+def one_line(text: str, limit: int = MAX_DETAIL_CHARS) -> str:
+    """`text` on one line (whitespace runs made one space), cut to `limit` characters with "..." where longer.
+
+    Why a cap: messages quote the client's input (a parameter's value, a tensor's name), which has no bound.
+    """
+    flat = " ".join(text.split())
+    return flat if len(flat) <= limit else flat[: limit - 3] + "..."
+
 
 class ServiceError(Exception):
-    """Base of every expected failure; `detail` is safe to show to the client."""
+    """Base of every expected failure; `detail` (one line, `one_line`) is safe to show to the client."""
 
     def __init__(self, detail: str) -> None:
+        detail = one_line(detail)
         super().__init__(detail)
         self.detail = detail
 
@@ -96,4 +109,5 @@ class ModelLoadError(ServiceError):
 
     def __init__(self, detail: str, public_detail: str | None = None) -> None:
         super().__init__(detail)
-        self.public_detail = public_detail if public_detail is not None else detail
+        self.public_detail = self.detail if public_detail is None else one_line(public_detail)
+        self.detail = detail  # uncut: it goes to the log and the CLI, never to a client

@@ -103,7 +103,13 @@ class Settings(BaseSettings):
     max_header_bytes: Annotated[
         int, Field(ge=1024, description="largest request head (h11's limit), bytes")
     ] = 16 * 1024
-    docs: Annotated[bool, Field(description="serve the Swagger UI at /docs and ReDoc at /redoc")] = True
+    docs: Annotated[
+        bool,
+        Field(
+            description="serve the Swagger UI at /docs and ReDoc at /redoc (their scripts come from a CDN, "
+            "pinned by Subresource Integrity); /openapi.json is served either way"
+        ),
+    ] = False
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     log_format: Annotated[
         LogFormat, Field(description="text lines, or json: one JSON object per line (with request_id)")

@@ -94,6 +94,8 @@ def create_app(
         lifespan=lifespan,
         docs_url=None,
         redoc_url=None,
+        # Starlette's slash redirect builds an absolute URL from the Host header (an open redirect): none at all
+        redirect_slashes=False,
     )
     install_exception_handlers(app)
     app.include_router(routes_depth.router)

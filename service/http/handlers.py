@@ -31,12 +31,12 @@ from service.errors import (
     UnsupportedContentTypeError,
     UnsupportedImageError,
     UnsupportedParameterError,
+    one_line,
 )
 
 log = logging.getLogger(__name__)
 
 CLIENT_CLOSED_REQUEST = 499
-_MAX_VALIDATION_DETAIL = 500  # characters of a 422 detail; the rest is cut
 
 # Looked up along the exception's MRO (`status_code_of`): a subclass without an entry gets its base's code.
 STATUS_CODES: dict[type[ServiceError], int] = {
@@ -88,8 +88,7 @@ def validation_detail(errors: Sequence[Any]) -> str:
         f"{'.'.join(str(part) for part in error.get('loc', ()))}: {error.get('msg', 'invalid')}"
         for error in errors
     ]
-    detail = "; ".join(parts) or "invalid request"
-    return detail if len(detail) <= _MAX_VALIDATION_DETAIL else detail[: _MAX_VALIDATION_DETAIL - 3] + "..."
+    return one_line("; ".join(parts) or "invalid request")
 
 
 async def _validation_error(_request: Request, exc: Exception) -> JSONResponse:

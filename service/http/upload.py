@@ -3,6 +3,7 @@
 The limit is enforced while the body arrives, so an oversized upload is never held in memory: a declared
 Content-Length over the limit is answered 413 before one body byte is read; otherwise the bytes are
 counted as they are received and the read fails with BodyTooLargeError (-> 413) as soon as they pass it.
+A request with a Content-Encoding (gzip, ...) is answered 415: bodies are read as sent, never inflated.
 The whole body must arrive within `body_timeout_s` of the request's headers, else BodyTimeoutError (-> 408):
 that bounds slow uploads and a Content-Length larger than what the client sends.
 """
@@ -22,6 +23,7 @@ from service.errors import (
     BodyTooLargeError,
     ClientDisconnectedError,
     UnsupportedContentTypeError,
+    one_line,
 )
 
 IMAGE_FIELD = "image"
@@ -34,8 +36,8 @@ def _too_large_detail(max_bytes: int) -> str:
 
 
 class BodySizeLimitMiddleware:
-    """Pure ASGI middleware: 413 for HTTP bodies over `max_bytes`, declared or streamed; 408 for bodies that
-    have not fully arrived `timeout_s` after the headers."""
+    """Pure ASGI middleware: 415 for a compressed body, 413 for HTTP bodies over `max_bytes`, declared or
+    streamed; 408 for bodies that have not fully arrived `timeout_s` after the headers."""
 
     def __init__(self, app: ASGIApp, max_bytes: int, timeout_s: float = DEFAULT_BODY_TIMEOUT_S) -> None:
         self.app = app
@@ -45,6 +47,11 @@ class BodySizeLimitMiddleware:
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
+            return
+        encoding = _content_encoding(scope)
+        if encoding is not None:
+            detail = f"unsupported Content-Encoding {one_line(encoding, 60)!r}: send the body uncompressed"
+            await send_json(send, 415, {"detail": detail})
             return
         declared = _content_length(scope)
         if declared is not None and declared > self.max_bytes:
@@ -73,6 +80,16 @@ class BodySizeLimitMiddleware:
             return message
 
         await self.app(scope, receive_bounded, send)
+
+
+def _content_encoding(scope: Scope) -> str | None:
+    """The request's Content-Encoding unless absent or `identity` (the service decodes no compression)."""
+    for name, value in scope["headers"]:
+        if name == b"content-encoding":
+            text = value.decode("latin-1").strip()
+            if text.lower() not in ("", "identity"):
+                return text
+    return None
 
 
 def _content_length(scope: Scope) -> int | None:

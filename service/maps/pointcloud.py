@@ -12,10 +12,11 @@ it is the form a 3-D viewer (or a robot) takes the depth in, and it carries the 
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from service.params import FOCAL_PX, MAX_DEPTH_M, PRINCIPAL_POINT_PX
 
 #: One vertex as written: float x, y, z then uchar red, green, blue, little-endian, no padding.
 PLY_VERTEX_DTYPE = np.dtype(
@@ -73,7 +74,8 @@ def point_cloud(
     disp = np.asarray(disp_px, dtype=np.float32)
     valid = np.isfinite(disp) & (disp > 0)
     depth = np.zeros_like(disp)
-    np.divide(np.float32(intrinsics.fx * baseline_m), disp, out=depth, where=valid)
+    with np.errstate(over="ignore"):  # an overflowing depth is inf, past any max_depth: left out
+        np.divide(np.float32(intrinsics.fx * baseline_m), disp, out=depth, where=valid)
     keep = valid & (depth <= max_depth_m)
     rows, cols = np.nonzero(keep)
     z = depth[keep]
@@ -112,10 +114,9 @@ def encode_ply(vertices: np.ndarray, intrinsics: Intrinsics, baseline_m: float) 
 
 
 def check_camera(intrinsics: Intrinsics, max_depth_m: float) -> None:
-    """ValueError (one line) unless fx, fy, max_depth are positive and finite and cx, cy finite."""
-    if not all(math.isfinite(v) and v > 0 for v in (intrinsics.fx, intrinsics.fy)):
-        raise ValueError(f"fx and fy must be positive and finite, got {intrinsics.fx}, {intrinsics.fy}")
-    if not all(math.isfinite(v) for v in (intrinsics.cx, intrinsics.cy)):
-        raise ValueError(f"cx and cy must be finite, got {intrinsics.cx}, {intrinsics.cy}")
-    if not (math.isfinite(max_depth_m) and max_depth_m > 0):
-        raise ValueError(f"max_depth must be positive and finite, got {max_depth_m}")
+    """ValueError (one line) unless fx, fy, cx, cy and max_depth are inside their `service.params` ranges."""
+    for name, value in (("fx", intrinsics.fx), ("fy", intrinsics.fy)):
+        FOCAL_PX.check(name, value)
+    for name, value in (("cx", intrinsics.cx), ("cy", intrinsics.cy)):
+        PRINCIPAL_POINT_PX.check(name, value)
+    MAX_DEPTH_M.check("max_depth", max_depth_m)

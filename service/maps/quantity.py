@@ -31,11 +31,14 @@ def default_focal_px(focal_ratio: float, width_px: int) -> float:
 
 
 def disparity_to_depth(disp_px: np.ndarray, focal_px: float, baseline_m: float) -> np.ndarray:
-    """depth_m = focal_px * baseline_m / disp_px (float32); 0 = invalid where disp_px is not finite, > 0."""
+    """depth_m = focal_px * baseline_m / disp_px (float32); 0 = invalid where disp_px is not finite, > 0, or so
+    small that the depth overflows float32 (never inf: JSON cannot carry it)."""
     disp = np.asarray(disp_px, dtype=np.float32)
     valid = np.isfinite(disp) & (disp > 0)
     depth_m = np.zeros_like(disp)
-    np.divide(np.float32(focal_px * baseline_m), disp, out=depth_m, where=valid)
+    with np.errstate(over="ignore"):
+        np.divide(np.float32(focal_px * baseline_m), disp, out=depth_m, where=valid)
+    depth_m[~np.isfinite(depth_m)] = 0.0
     return depth_m
 
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 import base64
 import binascii
 import json
+import re
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -31,6 +32,7 @@ from pydantic import BaseModel, Field, ValidationError
 from service.errors import BadRequestError, ImageTooLargeError, ImageTooSmallError, ServiceError
 from service.maps.codec import MIN_SIDE_PX, decode_image
 from service.maps.quantity import DISPARITY_QUANTITIES, Quantity
+from service.params import FOCAL_PX
 
 MODEL_NAME = "monoresmatch"
 PLATFORM = "onnxruntime_onnx"
@@ -39,7 +41,12 @@ IMAGE_INPUT = "image"
 BYTES_INPUT = "image_bytes"
 HEADER_LENGTH = "Inference-Header-Content-Length"
 BINARY_SIZE = "binary_data_size"
-_BYTES_LENGTH = struct.Struct("<I")  # the BYTES element prefix of the binary extension
+#: The longest request `id` accepted (it is echoed in the response, inside `max_output_bytes`).
+MAX_ID_CHARS = 256
+_BYTES_LENGTH = struct.Struct("<I")
+_DIGITS = re.compile(
+    r"[0-9]+"
+)  # a length is plain ASCII digits: no sign, no spaces, no "1_000"  # the BYTES element prefix of the binary extension
 
 ParameterValue = str | bool | int | float
 
@@ -148,10 +155,7 @@ def split_body(body: bytes, header_length: str | None) -> tuple[InferenceRequest
     if header_length is None:
         header, rest = body, b""
     else:
-        try:
-            size = int(header_length)
-        except ValueError:
-            size = -1
+        size = int(header_length) if _DIGITS.fullmatch(header_length) else -1
         if not 0 <= size <= len(body):
             raise TensorError(
                 f"{HEADER_LENGTH}={header_length!r} is not a length within the {len(body)}-byte body"
@@ -226,9 +230,21 @@ def _json_uint8(tensor: RequestInput, count: int) -> np.ndarray:
         raise TensorError(
             f"input {tensor.name!r} of shape {tensor.shape} needs {count} values, got {values.size}"
         )
-    if values.dtype.kind not in "iu" or values.min() < 0 or values.max() > 255:
+    if values.dtype.kind not in "iu" or values.min() < 0 or values.max() > 255 or _holds_bool(tensor.data):
         raise TensorError(f"input {tensor.name!r}: data must be integers in 0..255 (UINT8)")
     return values.astype(np.uint8).reshape(-1)
+
+
+def _holds_bool(data: list[Any]) -> bool:
+    """Whether nested lists hold a JSON true/false (numpy reads it as 1/0: not a UINT8 value)."""
+    stack: list[Any] = [data]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, list):
+            stack.extend(item)
+        elif isinstance(item, bool):
+            return True
+    return False
 
 
 def _encoded_image(tensor: RequestInput, raw: bytes | None) -> bytes:
@@ -263,9 +279,22 @@ def _focal_px(parameters: dict[str, ParameterValue]) -> float | None:
     value = parameters.get("focal_px")
     if value is None:
         return None
-    if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < float("inf"):
-        raise TensorError(f"parameter focal_px={value!r} must be a positive number (pixels)")
+    if isinstance(value, bool) or not isinstance(value, int | float) or not FOCAL_PX.contains(value):
+        raise TensorError(f"parameter focal_px={value!r} must be {FOCAL_PX.describe()}")
     return float(value)
+
+
+def _request_id(value: str | None) -> str | None:
+    """The request's `id`, echoed in the response: at most MAX_ID_CHARS characters of encodable text."""
+    if value is None:
+        return None
+    if len(value) > MAX_ID_CHARS:
+        raise TensorError(f"id of {len(value)} characters: at most {MAX_ID_CHARS}")
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError as exc:  # a lone surrogate escape in the JSON
+        raise TensorError("id is not valid Unicode text (a lone surrogate)") from exc
+    return value
 
 
 def _outputs(request: InferenceRequest) -> tuple[OutputRequest, ...]:
@@ -298,7 +327,7 @@ def parse_request(body: bytes, header_length: str | None, *, max_pixels: int) ->
         image = _raw_image(tensor, raw, max_pixels)
     else:
         image = decode_image(_encoded_image(tensor, raw), max_pixels=max_pixels)
-    return ParsedRequest(image, outputs, focal_px, request.id)
+    return ParsedRequest(image, outputs, focal_px, _request_id(request.id))
 
 
 @dataclass(frozen=True)
@@ -330,14 +359,15 @@ def encode_response(
         if output.binary:
             binary.append(np.ascontiguousarray(values, dtype="<f4").tobytes())
             tensor["parameters"][BINARY_SIZE] = len(binary[-1])
-        else:
-            tensor["data"] = np.asarray(values, dtype=np.float32).ravel().tolist()
+        else:  # JSON has no NaN or Infinity: a non-finite value is sent as 0, the service's "invalid"
+            finite = np.asarray(values, dtype=np.float32)
+            tensor["data"] = np.where(np.isfinite(finite), finite, 0.0).astype(np.float32).ravel().tolist()
         outputs.append(tensor)
     document: dict[str, Any] = {"model_name": MODEL_NAME, "model_version": model_version}
     if request_id is not None:
         document["id"] = request_id
     document.update(parameters=parameters, outputs=outputs)
-    header = json.dumps(document).encode("utf-8")
+    header = json.dumps(document, ensure_ascii=False, allow_nan=False).encode("utf-8")
     if not binary:
         return EncodedResponse(header, "application/json", {})
     return EncodedResponse(

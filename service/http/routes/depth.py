@@ -25,11 +25,8 @@ from service.maps.answer import Camera, MapRequest, Rendered, check_request, pre
 from service.maps.codec import PNG_SCALE, OutputFormat, decode_image, encoded_size, peek_size
 from service.maps.pointcloud import DEFAULT_MAX_DEPTH_M, PLY_MEDIA_TYPE
 from service.maps.quantity import Quantity
+from service.params import FOCAL_PX, MAX_DEPTH_M, PRINCIPAL_POINT_PX, Range
 
-#: Focal lengths up to this are accepted: beyond any camera, and depth stays finite in float32.
-MAX_FOCAL_PX = 1e9
-#: Principal points within this many pixels of the origin are accepted (any real camera's is in the image).
-MAX_PRINCIPAL_POINT_PX = 1e9
 #: After an image of at least this many pixels, freed memory is handed back to the system (`service.engine.memory`).
 RELEASE_AFTER_PIXELS = 4_000_000
 
@@ -159,12 +156,11 @@ def _response_headers(info: ModelInfo, quantity: Quantity, answer: _Answer) -> d
     return headers
 
 
-def _optional_px(description: str, *, positive: bool) -> Any:
-    """A finite query parameter in pixels (positive, or within MAX_PRINCIPAL_POINT_PX of 0)."""
-    if positive:
-        return Query(gt=0, le=MAX_FOCAL_PX, allow_inf_nan=False, description=description)
-    bound = MAX_PRINCIPAL_POINT_PX
-    return Query(ge=-bound, le=bound, allow_inf_nan=False, description=description)
+def _within(bounds: Range, description: str) -> Any:
+    """The Query of a float parameter inside `bounds` (`service.params`: 422 outside, or not finite)."""
+    return Query(
+        ge=bounds.low, le=bounds.high, allow_inf_nan=False, description=f"{description}; {bounds.describe()}"
+    )
 
 
 @router.post(
@@ -191,26 +187,18 @@ async def estimate_depth(
     ] = OutputFormat.PNG,
     focal_px: Annotated[
         float | None,
-        Query(
-            gt=0,
-            le=MAX_FOCAL_PX,
-            allow_inf_nan=False,
-            description="focal length in pixels for depth; default: training focal ratio x width",
-        ),
+        _within(FOCAL_PX, "focal length in pixels for depth; default: training focal ratio x width"),
     ] = None,
-    fx: Annotated[
-        float | None, _optional_px("ply: focal length x, px; default focal_px", positive=True)
-    ] = None,
-    fy: Annotated[float | None, _optional_px("ply: focal length y, px; default fx", positive=True)] = None,
+    fx: Annotated[float | None, _within(FOCAL_PX, "ply: focal length x, px; default focal_px")] = None,
+    fy: Annotated[float | None, _within(FOCAL_PX, "ply: focal length y, px; default fx")] = None,
     cx: Annotated[
-        float | None, _optional_px("ply: principal point x, px; default W / 2", positive=False)
+        float | None, _within(PRINCIPAL_POINT_PX, "ply: principal point x, px; default W / 2")
     ] = None,
     cy: Annotated[
-        float | None, _optional_px("ply: principal point y, px; default H / 2", positive=False)
+        float | None, _within(PRINCIPAL_POINT_PX, "ply: principal point y, px; default H / 2")
     ] = None,
     max_depth: Annotated[
-        float,
-        Query(gt=0, allow_inf_nan=False, description="ply: points farther than this (metres) are left out"),
+        float, _within(MAX_DEPTH_M, "ply: points farther than this (metres) are left out")
     ] = DEFAULT_MAX_DEPTH_M,
 ) -> Response:
     camera = Camera(focal_px, fx, fy, cx, cy, max_depth)

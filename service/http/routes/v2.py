@@ -58,7 +58,8 @@ def status_of(exc: ServiceError) -> int:
 
 
 def error_response(exc: ServiceError) -> JSONResponse:
-    headers = {"Retry-After": str(exc.retry_after_s)} if isinstance(exc, QueueFullError) else None
+    retry_after_s = getattr(exc, "retry_after_s", None)  # queue full, not ready, or past the deadline
+    headers = {"Retry-After": str(retry_after_s)} if retry_after_s is not None else None
     return JSONResponse({"error": exc.detail}, status_code=status_of(exc), headers=headers)
 
 
@@ -236,8 +237,9 @@ def _response_parameters(info: ModelInfo, focal_px: float, run_s: float) -> dict
     return parameters
 
 
-#: Bytes per value of a JSON-encoded float32 output ("-12.345678, "): the estimate the output cap is checked on.
-JSON_BYTES_PER_VALUE = 16
+#: The fewest bytes a JSON-encoded output value takes ("0.0, "): what the cap is checked on before inference,
+#: so that only an answer that cannot fit is refused early; the encoded answer itself is measured after.
+JSON_MIN_BYTES_PER_VALUE = 5
 
 
 @dataclass(frozen=True)
@@ -249,14 +251,20 @@ class _Job:
 
 
 def _check_output_size(parsed: v2.ParsedRequest, max_output_bytes: int) -> None:
-    """Refuse (413) before inference what the encoded answer would make larger than `max_output_bytes`."""
+    """Refuse (413) before inference an answer that cannot fit `max_output_bytes`: its values alone need
+    more (4 bytes each as binary data, at least JSON_MIN_BYTES_PER_VALUE as JSON)."""
     pixels = parsed.image.shape[0] * parsed.image.shape[1]
-    size = sum(pixels * (4 if out.binary else JSON_BYTES_PER_VALUE) for out in parsed.outputs)
+    size = sum(pixels * (4 if out.binary else JSON_MIN_BYTES_PER_VALUE) for out in parsed.outputs)
     if size > max_output_bytes:
-        raise OutputTooLargeError(
-            f"the outputs for a {parsed.image.shape[1]}x{parsed.image.shape[0]} image are about {size} bytes, "
-            f"over max_output_bytes={max_output_bytes}: ask for binary_data outputs, or send a smaller image"
-        )
+        raise _too_large(parsed, f"at least {size}", max_output_bytes)
+
+
+def _too_large(parsed: v2.ParsedRequest, size: str, max_output_bytes: int) -> OutputTooLargeError:
+    height, width = parsed.image.shape[:2]
+    return OutputTooLargeError(
+        f"the outputs for a {width}x{height} image are {size} bytes, over max_output_bytes={max_output_bytes}: "
+        "ask for binary_data outputs, or send a smaller image"
+    )
 
 
 def _process(job: _Job, session: DepthSession) -> tuple[v2.EncodedResponse, float]:
@@ -277,6 +285,8 @@ def _process(job: _Job, session: DepthSession) -> tuple[v2.EncodedResponse, floa
         request_id=parsed.request_id,
         parameters=_response_parameters(info, focal, run_s),
     )
+    if len(encoded.body) > job.max_output_bytes:  # the real size, id and parameters included
+        raise _too_large(parsed, str(len(encoded.body)), job.max_output_bytes)
     return encoded, run_s
 
 

@@ -33,7 +33,7 @@ UPLOAD_LIMIT = 4 * 1024 * 1024
 
 @pytest.fixture(scope="module")
 def client(model_path: Path) -> Iterator[TestClient]:
-    settings = Settings(model_path=model_path, provider="cpu", max_upload_bytes=UPLOAD_LIMIT)
+    settings = Settings(model_path=model_path, provider="cpu", max_upload_bytes=UPLOAD_LIMIT, docs=True)
     with TestClient(create_app(settings)) as test_client:
         wait_ready(test_client)
         yield test_client

@@ -445,10 +445,11 @@ def test_corrupt_images_do_not_expose_decoder_internals(client: TestClient) -> N
     assert "MAX_TEXT_CHUNK" not in response.text and "Plugin" not in response.text
 
 
-def test_docs_are_pinned_and_can_be_turned_off(client: TestClient, model_path: Path) -> None:
-    page = client.get("/docs").text
-    assert "swagger-ui-dist@5.17.14/" in page and "swagger-ui-dist@5/" not in page
-    assert "redoc@2.1.5/" in client.get("/redoc").text
+def test_docs_are_pinned_and_can_be_turned_off(model_path: Path) -> None:
+    with TestClient(create_app(Settings(model_path=model_path, docs=True))) as docs:
+        page = docs.get("/docs").text
+        assert "swagger-ui-dist@5.17.14/" in page and "swagger-ui-dist@5/" not in page
+        assert "redoc@2.1.5/" in docs.get("/redoc").text
     with TestClient(create_app(Settings(model_path=model_path, docs=False))) as no_docs:
         assert no_docs.get("/docs").status_code == 404 and no_docs.get("/redoc").status_code == 404
         assert no_docs.get("/openapi.json").status_code == 200

@@ -40,7 +40,7 @@ def v2_server(tmp_path_factory: pytest.TempPathFactory, model_path: Path) -> Ite
         tmp_path_factory.mktemp("v2"),
         *("--model", str(model_path), "--provider", "cpu", "--max-upload-bytes", str(UPLOAD_LIMIT)),
         *("--max-pixels", str(MAX_PIXELS), "--max-concurrency", "1", "--queue-size", "1"),
-        env={"MRM_LOG_FORMAT": "json"},
+        env={"MRM_LOG_FORMAT": "json", "MRM_DOCS": "true"},
     ) as proc:
         yield proc
 
