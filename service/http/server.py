@@ -1,7 +1,8 @@
 """uvicorn as the depth service runs it: a connection cap, a header deadline, quiet accept failures.
 
 uvicorn times out idle keep-alive connections, but it has no deadline for a request's headers (a client
-that sends one header byte every few seconds holds its socket for ever) and no cap on open connections
+that sends one header byte every few seconds holds its socket for ever), no size cap on a head that arrives
+in one read (h11 bounds only incomplete ones) and no cap on open connections
 (its `limit_concurrency` answers 503 only once a request has arrived, so idle sockets still use up file
 descriptors until accept() fails). `GuardedH11Protocol` adds both per connection; the body deadline is the
 upload middleware's (`service.http.upload`). When the process does run out of descriptors, the event loop logs
@@ -33,6 +34,9 @@ FD_RESERVE = 64
 #: Errors of accept() and friends when the process or the system is out of a resource.
 RESOURCE_ERRNOS = frozenset({errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM})
 RESOURCE_LOG_INTERVAL_S = 10.0
+HEAD_END = b"\r\n\r\n"
+#: After a 431, how long the rest of the client's head is read and dropped before the socket closes, s.
+DRAIN_S = 1.0
 
 
 class RateLimitedLog:
@@ -113,24 +117,55 @@ def _raw_response(status: int, reason: str, detail: str, extra: tuple[str, ...] 
     return ("\r\n".join(lines) + "\r\n\r\n").encode("ascii") + body
 
 
+class HeadCounter:
+    """Counts the bytes of one request head (up to its blank line) as they arrive, in any number of pieces.
+
+    Why not h11's own limit: it bounds only a head that is still incomplete, so a head that arrives whole
+    in one read passes whatever its size.
+    """
+
+    def __init__(self, max_bytes: int) -> None:
+        self.max_bytes = max_bytes
+        self._seen = 0
+        self._tail = b""  # the last 3 bytes seen, for a blank line split across reads
+        self._done = False
+
+    def feed(self, data: bytes) -> bool:
+        """Whether the head is still within `max_bytes` after `data` (True once it has ended within it)."""
+        if self._done:
+            return True
+        window = self._tail + data
+        end = window.find(HEAD_END)
+        if end >= 0:
+            self._done = True
+            return self._seen + end - len(self._tail) + len(HEAD_END) <= self.max_bytes
+        self._seen += len(data)
+        self._tail = window[-(len(HEAD_END) - 1) :]
+        return self._seen <= self.max_bytes
+
+
 class GuardedH11Protocol(H11Protocol):
     """uvicorn's h11 protocol with a cap on open connections and a deadline for each request's headers.
 
     Past `max_connections`, a new connection is answered 503 (`Retry-After: 1`) and closed at once, before
     any of its bytes are read. A connection whose request headers are not complete `header_timeout_s` after
-    it opened (or after its previous response) is answered 408 and closed. Subclass it through
-    `protocol_class`, which sets the two limits.
+    it opened (or after its previous response) is answered 408 and closed; one whose request head passes
+    `max_header_bytes` is answered 431 and closed, however the head arrives. Subclass it through
+    `protocol_class`, which sets the three limits.
     """
 
     max_connections = 1024
     header_timeout_s = 10.0
+    max_header_bytes = 16 * 1024
     _refusals = RateLimitedLog(log, RESOURCE_LOG_INTERVAL_S)
     _header_timeouts = RateLimitedLog(log, RESOURCE_LOG_INTERVAL_S)
+    _header_refusals = RateLimitedLog(log, RESOURCE_LOG_INTERVAL_S)
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self._header_deadline: asyncio.TimerHandle | None = None
         self._refused = False
+        self._head = HeadCounter(self.max_header_bytes)
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         super().connection_made(transport)
@@ -144,8 +179,23 @@ class GuardedH11Protocol(H11Protocol):
         self._arm_header_deadline()
 
     def data_received(self, data: bytes) -> None:
-        if not self._refused:
-            super().data_received(data)
+        if self._refused:
+            return  # answered and closing: what still arrives is read and dropped
+        if self.conn.their_state is h11.IDLE and not self._head.feed(data):
+            self._refuse_head()
+            return
+        super().data_received(data)
+
+    def _refuse_head(self) -> None:
+        """Answer 431 and close: FIN first, then drop what the client still sends (no reset before it reads)."""
+        self._refused = True
+        self._disarm_header_deadline()
+        detail = f"request head larger than max_header_bytes={self.max_header_bytes}"
+        self.transport.write(_raw_response(431, "Request Header Fields Too Large", detail))
+        if self.transport.can_write_eof():
+            self.transport.write_eof()
+        self.loop.call_later(DRAIN_S, self.transport.close)
+        self._header_refusals.log(logging.INFO, "closed a connection: %s", detail)
 
     def connection_lost(self, exc: Exception | None) -> None:
         self._disarm_header_deadline()
@@ -153,6 +203,7 @@ class GuardedH11Protocol(H11Protocol):
 
     def on_response_complete(self) -> None:
         super().on_response_complete()
+        self._head = HeadCounter(self.max_header_bytes)
         if not self.transport.is_closing():
             self._arm_header_deadline()
 
@@ -187,9 +238,15 @@ def connection_cap(settings: Settings, fd_soft_limit: int | None = None) -> int:
     return max(1, min(settings.max_connections, fd_soft_limit - reserve))
 
 
-def protocol_class(max_connections: int, header_timeout_s: float) -> type[GuardedH11Protocol]:
+def protocol_class(
+    max_connections: int, header_timeout_s: float, max_header_bytes: int = GuardedH11Protocol.max_header_bytes
+) -> type[GuardedH11Protocol]:
     """A GuardedH11Protocol subclass with these limits (uvicorn instantiates the class it is given)."""
-    attributes = {"max_connections": max_connections, "header_timeout_s": header_timeout_s}
+    attributes = {
+        "max_connections": max_connections,
+        "header_timeout_s": header_timeout_s,
+        "max_header_bytes": max_header_bytes,
+    }
     return type("ConfiguredH11Protocol", (GuardedH11Protocol,), attributes)
 
 
@@ -207,7 +264,7 @@ def uvicorn_config(app: Any, settings: Settings) -> uvicorn.Config:
         app,
         host=settings.host,
         port=settings.port,
-        http=protocol_class(cap, settings.header_timeout_s),
+        http=protocol_class(cap, settings.header_timeout_s, settings.max_header_bytes),
         log_config=None,  # keep the root logger the CLI set up: one format for uvicorn and the service
         lifespan="on",
         timeout_keep_alive=math.ceil(settings.keep_alive_timeout_s),

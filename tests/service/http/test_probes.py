@@ -7,6 +7,7 @@ from __future__ import annotations
 import base64
 import hashlib
 import json
+import socket
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -18,7 +19,7 @@ import pytest
 from service.http.docs import SRI
 from service.params import FOCAL_PX, MAX_DEPTH_M, PRINCIPAL_POINT_PX
 from tests.service.conftest import ServerProcess, ready_server, start_server
-from tests.service.live import png_bytes
+from tests.service.live import png_bytes, read_all
 
 MODEL_URL = "/v2/models/monoresmatch/infer"
 SMALL_PNG = png_bytes(40, 24, value=90)
@@ -244,3 +245,46 @@ def test_v2_bytes_input_with_huge_base64_error_stays_short(server: ServerProcess
     }
     response = _infer(server, document)
     assert response.status_code == 400 and len(strict_json(response.text)["error"]) <= 500
+
+
+# the header cap, however the head arrives
+
+
+def _head(header_bytes: int) -> bytes:
+    return (f"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Big: {'a' * header_bytes}\r\n\r\n").encode("ascii")
+
+
+def _status_line(sock: socket.socket) -> bytes:
+    return read_all(sock, timeout_s=10).split(b"\r\n", 1)[0]
+
+
+@pytest.mark.parametrize("size", [20 * 1024, 100 * 1024, 400 * 1024])
+def test_a_head_over_the_cap_in_one_write_is_431(server: ServerProcess, size: int) -> None:
+    port = int(server.base_url.rsplit(":", 1)[1])
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
+        sock.sendall(_head(size))
+        assert _status_line(sock) == b"HTTP/1.1 431 Request Header Fields Too Large"
+
+
+def test_a_head_over_the_cap_in_many_small_writes_is_431(server: ServerProcess) -> None:
+    port = int(server.base_url.rsplit(":", 1)[1])
+    head = _head(40 * 1024)
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        try:
+            for start in range(0, len(head), 1000):
+                sock.sendall(head[start : start + 1000])
+        except (BrokenPipeError, ConnectionResetError):
+            pass  # the server answered and closed before the last pieces: the answer is still there to read
+        assert _status_line(sock) == b"HTTP/1.1 431 Request Header Fields Too Large"
+
+
+def test_a_head_under_the_cap_is_served_and_keep_alive_counts_each_head(server: ServerProcess) -> None:
+    port = int(server.base_url.rsplit(":", 1)[1])
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
+        for _ in range(3):  # three heads of 10 KiB on one connection: each under the cap, together over it
+            sock.sendall(_head(10 * 1024))
+            answer = b""
+            while not answer.endswith(b"}"):
+                answer += sock.recv(65536)
+            assert answer.startswith(b"HTTP/1.1 200 OK"), answer
