@@ -38,7 +38,9 @@ class ServiceState:
     def mark_ready(self, session: DepthSession, load_s: float) -> None:
         self.session, self.load_s, self.status, self.reason = session, load_s, "ready", "ready"
         if session.warmup_run_s is not None:
-            self.limiter.estimate_run_s(session.warmup_run_s)
+            self.limiter.estimate_run_s(
+                session.warmup_run_s, session.info.net_height * session.info.net_width
+            )
         self.metrics.ready.set(1)
 
     def mark_failed(self, reason: str) -> None:

@@ -209,7 +209,9 @@ async def estimate_depth(
         width, height = peek_size(data, max_pixels=settings.max_pixels)
         _check_output_size(output_format, width, height, settings.max_output_bytes)
         job = _Job(map_request, settings.max_pixels)
-        result = await limiter.run(partial(_process, data, job, session), request.is_disconnected)
+        result = await limiter.run(
+            partial(_process, data, job, session), request.is_disconnected, pixels=width * height
+        )
     answer = result.value
     metrics.inference_latency.observe(answer.inference_s)
     headers = _response_headers(session.info, quantity, answer)

@@ -301,7 +301,11 @@ async def _infer(request: Request, model_name: str, model_version: str | None) -
             settings.max_pixels,
             settings.max_output_bytes,
         )
-        result = await state.limiter.run(partial(_process, job, session), request.is_disconnected)
+        # the image is parsed in the slot: the deadline rule assumes the network size (the warm-up's)
+        net_pixels = session.info.net_height * session.info.net_width
+        result = await state.limiter.run(
+            partial(_process, job, session), request.is_disconnected, pixels=net_pixels
+        )
     encoded, run_s = result.value
     state.metrics.inference_latency.observe(run_s)
     return Response(encoded.body, media_type=encoded.media_type, headers=encoded.headers)
