@@ -74,6 +74,24 @@ class Artefact:
     cached: bool  # an entry of the download cache (removed again when it is not a usable archive)
 
 
+#: A released model is ~170 MB of weights, ~510 MB with its Adam moments: 1 GiB leaves room for both.
+MAX_DOWNLOAD_BYTES = 1 << 30
+#: The unpacked archive: the checkpoint (as large as the archive: float weights barely compress) and slack.
+MAX_UNPACKED_BYTES = 2 << 30
+#: A checkpoint folder holds a handful of files; macOS debris doubles them.
+MAX_FILES = 1000
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Bounds on what a fetch may bring in: the archive's bytes (downloaded or local), and its unpacked bytes
+    and file count (checked from the archive's listing before anything is written, and again while writing)."""
+
+    download_bytes: int = MAX_DOWNLOAD_BYTES
+    unpacked_bytes: int = MAX_UNPACKED_BYTES
+    files: int = MAX_FILES
+
+
 @dataclass(frozen=True)
 class FetchResult:
     onnx: Path
@@ -160,12 +178,17 @@ def _gdown_error(exc: Exception, url: str) -> WeightsError:
     )
 
 
-def download_file(url: str, dest: Path, *, drive: bool = False) -> None:
+class _TooLarge(WeightsError):
+    """A download announced or sent more than its limit (its `.part` is removed: nothing to resume)."""
+
+
+def download_file(url: str, dest: Path, *, drive: bool = False, max_bytes: int = MAX_DOWNLOAD_BYTES) -> None:
     """Download `url` to `dest` with gdown: a resumable `.part` beside `dest`, renamed on completion.
 
     `drive` keeps gdown's Google Drive cookies (confirmation pages); a mirror is a plain GET, resumed with a
     Range request when a `.part` of an earlier try is there. Raises `WeightsError` (HTTP status, no network,
-    an incomplete transfer: the `.part` stays for the next try; `_NotAFile`: Drive gave no file).
+    an incomplete transfer: the `.part` stays for the next try; `_NotAFile`: Drive gave no file; `_TooLarge`:
+    a Content-Length or a transfer over `max_bytes`, stopped at the first chunk past it).
     """
     import gdown
     import requests
@@ -175,6 +198,14 @@ def download_file(url: str, dest: Path, *, drive: bool = False) -> None:
     with tqdm(desc=f"download {dest.name}", unit="B", unit_scale=True, file=sys.stderr, disable=None) as bar:
 
         def progress(done: int, total: int | None) -> None:
+            if max(done, total or 0) > max_bytes:  # raised out of gdown: it stops the transfer
+                announced = (
+                    f"announces {total} bytes" if total and total > max_bytes else f"sent {done} bytes"
+                )
+                raise _TooLarge(
+                    f"{public_url(url)} {announced}, over the limit of {max_bytes} "
+                    "(--max-download-bytes; a released model is under 1 GiB)"
+                )
             bar.total = total
             bar.update(done - bar.n)
 
@@ -191,10 +222,15 @@ def download_file(url: str, dest: Path, *, drive: bool = False) -> None:
             )
         except (requests.RequestException, DownloadError, OSError) as exc:
             raise _gdown_error(exc, url) from exc
+        except _TooLarge:
+            for part in dest.parent.glob(f"{dest.name}*.part"):
+                part.unlink(missing_ok=True)
+            raise
 
 
-def download_drive_folder(folder_id: str, dest: Path) -> None:
-    """A Drive folder into `dest` (downloaded into `dest.part/`, renamed on completion)."""
+def download_drive_folder(folder_id: str, dest: Path, max_bytes: int = MAX_DOWNLOAD_BYTES) -> None:
+    """A Drive folder into `dest` (downloaded into `dest.part/`, renamed on completion); `_TooLarge` (and the
+    folder removed) when its files add up to more than `max_bytes`."""
     import gdown
     import requests
     from gdown.exceptions import DownloadError
@@ -207,10 +243,14 @@ def download_drive_folder(folder_id: str, dest: Path) -> None:
         )
     except (requests.RequestException, DownloadError, OSError) as exc:
         raise _gdown_error(exc, DRIVE_DOWNLOAD_URL.format(id=folder_id)) from exc
+    total = sum(item.stat().st_size for item in part.rglob("*") if item.is_file())
+    if total > max_bytes:
+        shutil.rmtree(part)
+        raise _TooLarge(f"Drive folder {folder_id} holds {total} bytes, over the limit of {max_bytes}")
     os.replace(part, dest)
 
 
-def _download_from_drive(model: ReleasedModel, dest: Path) -> None:
+def _download_from_drive(model: ReleasedModel, dest: Path, max_bytes: int) -> None:
     """The model's Drive id as a file, else as a folder. Raises `WeightsError` naming the browser route."""
     hint = (
         f"download {model.drive_url} in a browser and run `mrm-weights fetch {model.name} --source FILE` "
@@ -218,11 +258,11 @@ def _download_from_drive(model: ReleasedModel, dest: Path) -> None:
     )
     try:
         try:
-            download_file(DRIVE_DOWNLOAD_URL.format(id=model.drive_id), dest, drive=True)
+            download_file(DRIVE_DOWNLOAD_URL.format(id=model.drive_id), dest, drive=True, max_bytes=max_bytes)
         except _NotAFile as file_error:
             log.info("Drive id %s is not a file (%s); trying it as a folder", model.drive_id, file_error)
             try:
-                download_drive_folder(model.drive_id, dest)
+                download_drive_folder(model.drive_id, dest, max_bytes)
             except WeightsError as folder_error:
                 raise WeightsError(
                     f"Google Drive gives neither a file nor a folder for {model.drive_url} "
@@ -258,8 +298,10 @@ def _remove_entry(entry: Path) -> None:
     entry.with_name(entry.name + ".sha256").unlink(missing_ok=True)
 
 
-def download_cached(model: ReleasedModel, url: str | None, cache: Path) -> Artefact:
-    """The model's Drive file (`url=None`) or `url`, from the cache or downloaded into it."""
+def download_cached(
+    model: ReleasedModel, url: str | None, cache: Path, max_bytes: int = MAX_DOWNLOAD_BYTES
+) -> Artefact:
+    """The model's Drive file (`url=None`) or `url`, from the cache or downloaded into it (`max_bytes` at most)."""
     key = url or DRIVE_DOWNLOAD_URL.format(id=model.drive_id)
     entry = cache / "downloads" / f"{model.name}-{hashlib.sha256(key.encode()).hexdigest()[:16]}"
     origin = public_url(url) if url else model.drive_url
@@ -268,10 +310,10 @@ def download_cached(model: ReleasedModel, url: str | None, cache: Path) -> Artef
         log.info("%s: cached %s (sha256 %s), no download", model.name, entry, digest)
         return Artefact(entry, digest, origin, cached=True)
     if url is None:
-        _download_from_drive(model, entry)
+        _download_from_drive(model, entry, max_bytes)
     else:
         try:
-            download_file(url, entry)
+            download_file(url, entry, max_bytes=max_bytes)
         except WeightsError as exc:
             raise WeightsError(f"cannot download {model.name}: {exc}") from exc
     digest = sha256_of(entry)
@@ -279,43 +321,137 @@ def download_cached(model: ReleasedModel, url: str | None, cache: Path) -> Artef
     return Artefact(entry, digest, origin, cached=True)
 
 
-def obtain(model: ReleasedModel, source: str | None, cache: Path) -> Artefact:
-    """`source`: None (the model's Drive id), an http(s) URL, or a local archive file or folder."""
+def obtain(model: ReleasedModel, source: str | None, cache: Path, limits: Limits = Limits()) -> Artefact:
+    """`source`: None (the model's Drive id), an http(s) URL, or a local archive file or folder.
+
+    A local source must be a regular file (at most `limits.download_bytes`) or a folder: a device
+    (`/dev/zero`), a FIFO or a socket would never end."""
     if source is None or source.startswith(("http://", "https://")):
-        return download_cached(model, source, cache)
+        return download_cached(model, source, cache, limits.download_bytes)
     if "://" in source:
         raise WeightsError(f"--source {source!r}: only http(s) URLs and local files are supported")
     path = Path(source).expanduser()
     if not path.exists():
         raise WeightsError(f"--source {source}: no such file or folder")
+    if not (path.is_file() or path.is_dir()):
+        raise WeightsError(f"--source {source}: not a regular file or a folder (a device, FIFO or socket)")
+    if path.is_file() and path.stat().st_size > limits.download_bytes:
+        raise WeightsError(
+            f"--source {source}: {path.stat().st_size} bytes, over the limit of {limits.download_bytes} "
+            "(--max-download-bytes)"
+        )
     return Artefact(path, sha256_of(path), f"file {path.name}", cached=False)
 
 
 # ---------------------------------------------------------------------------------- unpack and locate
 
 
-def unpack(artefact: Artefact, work: Path) -> Path:
+class _Refused(WeightsError):
+    """The archive is readable but breaks a bound or a safety rule (not damaged: said as it is)."""
+
+
+#: tarfile's filter errors, in words.
+_TAR_REFUSALS = {
+    "AbsolutePathError": "an absolute path",
+    "OutsideDestinationError": "a path outside the folder",
+    "SpecialFileError": "a device, FIFO or other special file",
+    "AbsoluteLinkError": "a link to an absolute path",
+    "LinkOutsideDestinationError": "a link out of the folder",
+}
+
+
+class _Budget:
+    """Counts files and bytes against `Limits` while an archive is unpacked."""
+
+    def __init__(self, limits: Limits) -> None:
+        self.limits = limits
+        self.files = 0
+        self.bytes = 0
+
+    def check_listing(self, count: int, total: int) -> None:
+        """The archive's own listing, before anything is written."""
+        self._check(count, total, "lists")
+
+    def add(self, size: int) -> None:
+        """One more file of `size` bytes written."""
+        self.files += 1
+        self.bytes += size
+        self._check(self.files, self.bytes, "unpacks to")
+
+    def _check(self, count: int, total: int, verb: str) -> None:
+        if count > self.limits.files:
+            raise _Refused(f"{verb} {count} files, over the limit of {self.limits.files}")
+        if total > self.limits.unpacked_bytes:
+            raise _Refused(
+                f"{verb} {total} bytes, over the limit of {self.limits.unpacked_bytes} (--max-unpacked-bytes)"
+            )
+
+
+def _unzip(path: Path, work: Path, budget: _Budget) -> None:
+    with zipfile.ZipFile(path) as archive:
+        members = archive.infolist()
+        encrypted = next((m.filename for m in members if m.flag_bits & 0x1), None)
+        if encrypted is not None:
+            raise _Refused(
+                f"is an encrypted zip ({encrypted!r} needs a password): unpack it and pass the folder"
+            )
+        budget.check_listing(len(members), sum(m.file_size for m in members))
+        for member in tqdm(members, desc="unpack", unit="file", file=sys.stderr, disable=None):
+            # zipfile drops absolute paths and '..' parts, and stops a member at its listed size
+            written = Path(archive.extract(member, work))
+            budget.add(written.stat().st_size if written.is_file() else 0)
+
+
+def _untar(path: Path, work: Path, budget: _Budget) -> None:
+    with tarfile.open(path) as archive:
+        members = archive.getmembers()
+        budget.check_listing(len(members), sum(m.size for m in members if m.isfile()))
+        for member in members:  # the safety filter over the whole listing first: all or nothing
+            tarfile.data_filter(member, str(work))
+
+        def checked(member: tarfile.TarInfo, dest: str) -> tarfile.TarInfo | None:
+            kept = tarfile.data_filter(member, dest)  # no links out of `work`, no devices
+            budget.add(member.size if member.isfile() else 0)
+            return kept
+
+        archive.extractall(work, members=members, filter=checked)
+
+
+def _unpack_problem(path: Path, work: Path, limits: Limits) -> str | None:
+    """None once the archive at `path` is unpacked into `work`, else what is wrong with it (a phrase)."""
+    budget = _Budget(limits)
+    try:
+        if zipfile.is_zipfile(path):
+            _unzip(path, work, budget)
+            return None
+        if tarfile.is_tarfile(str(path)):
+            _untar(path, work, budget)
+            return None
+        return "is not a zip or tar archive"
+    except tarfile.FilterError as exc:
+        member = exc.tarinfo.name if exc.tarinfo is not None else "?"
+        kind = _TAR_REFUSALS.get(type(exc).__name__, type(exc).__name__)
+        raise _Refused(f"holds {member!r}, {kind}: refused") from exc
+    except (zipfile.BadZipFile, tarfile.TarError, EOFError, zlib.error, NotImplementedError) as exc:
+        return f"is a damaged archive ({_short(exc)})"
+
+
+def unpack(artefact: Artefact, work: Path, limits: Limits = Limits()) -> Path:
     """The folder holding the archive's files: `artefact.path` itself for a folder, else its zip or tar
-    extracted into `work`. Raises `WeightsError` for anything else or a damaged archive; a damaged cache entry
-    is removed, so that the next fetch downloads it again."""
+    extracted into `work` within `limits`. Raises `WeightsError`, one line naming the archive, for anything
+    else: not an archive, a damaged one (a damaged cache entry is removed, so that the next fetch downloads it
+    again), an encrypted zip, a tar member the safety filter refuses, too many files or bytes, a full disk."""
     path = artefact.path
     if path.is_dir():
         return path
     try:
-        if zipfile.is_zipfile(path):
-            with zipfile.ZipFile(path) as archive:
-                for member in tqdm(
-                    archive.infolist(), desc="unpack", unit="file", file=sys.stderr, disable=None
-                ):
-                    archive.extract(member, work)  # zipfile drops absolute paths and '..' parts
-            return work
-        if tarfile.is_tarfile(str(path)):
-            with tarfile.open(path) as archive:
-                archive.extractall(work, filter="data")  # no links out of `work`, no devices
-            return work
-        problem = "is not a zip or tar archive"
-    except (zipfile.BadZipFile, tarfile.TarError, EOFError, zlib.error, NotImplementedError) as exc:
-        problem = f"is a damaged archive ({_short(exc)})"
+        problem = _unpack_problem(path, work, limits)
+    except _Refused as exc:
+        raise WeightsError(f"{artefact.origin} {exc}") from exc
+    except (OSError, RuntimeError) as exc:  # a full disk, a quota; zipfile's RuntimeError for odd members
+        raise WeightsError(f"{artefact.origin}: unpacking failed: {_short(exc)}") from exc
+    if problem is None:
+        return work
     size = path.stat().st_size
     message = f"{artefact.origin} {problem} ({size} bytes, sha256 {artefact.sha256[:12]}...; truncated?)"
     if artefact.cached:
@@ -398,11 +534,12 @@ def fetch_model(
     verify_images: Sequence[Path] | None = None,
     force: bool = False,
     int8: bool = False,
+    limits: Limits = Limits(),
 ) -> FetchResult:
     """Obtain, unpack, import and export `model` to `output_dir/NAME.onnx` and `output_dir/NAME.pt`; with
     `int8`, NAME.onnx is the int8 model of `export.quantize` (its IR NAME.xml + NAME.bin beside it).
 
-    Skips the import and export when both files are up to date (`is_up_to_date`) unless `force`. Raises
+    `limits` bound the download and the unpacked archive. Skips the import and export when both files are up to date (`is_up_to_date`) unless `force`. Raises
     `WeightsError`, `model.checkpoint.CheckpointError` (not a monoResMatch checkpoint: the importer's list of
     missing / extra / mis-shaped variables), `export.onnx_export.ExportError` and `ImportError` (no TensorFlow).
     """
@@ -410,13 +547,13 @@ def fetch_model(
     from model.tf_import.importer import write_imported_checkpoint
 
     cache = cache_root()
-    artefact = obtain(model, source, cache)
+    artefact = obtain(model, source, cache, limits)
     onnx_path, pt_path = output_dir / f"{model.name}.onnx", output_dir / f"{model.name}.pt"
     if not force and is_up_to_date(onnx_path, pt_path, artefact.sha256, net_size, flip, int8):
         return FetchResult(onnx_path, pt_path, artefact.sha256, artefact.origin)
     (cache / "work").mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix=f"{model.name}-", dir=cache / "work") as work:
-        prefix = locate_checkpoint(unpack(artefact, Path(work)), artefact.origin)
+        prefix = locate_checkpoint(unpack(artefact, Path(work), limits), artefact.origin)
         with atomic_path(pt_path, suffix=".pt") as pt_tmp:
             write_imported_checkpoint(
                 prefix,

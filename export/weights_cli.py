@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 from export.cli import net_size
+from export.weights import MAX_DOWNLOAD_BYTES, MAX_FILES, MAX_UNPACKED_BYTES
 from export.weights_registry import BY_NAME, LICENCE_NOTE, MODELS, format_listing
 from model.cli_common import CliError, OneLineArgumentParser, setup_logging
 
@@ -70,10 +71,35 @@ def build_parser() -> OneLineArgumentParser:
         choices=["int8"],
         help="export the int8 model (NNCF; NAME.xml + NAME.bin beside NAME.onnx; OpenVINO EP only)",
     )
+    fetch.add_argument(
+        "--max-download-bytes",
+        type=_positive_int,
+        default=MAX_DOWNLOAD_BYTES,
+        metavar="N",
+        help=f"refuse an archive (downloaded or --source FILE) larger than N bytes (default {MAX_DOWNLOAD_BYTES})",
+    )
+    fetch.add_argument(
+        "--max-unpacked-bytes",
+        type=_positive_int,
+        default=MAX_UNPACKED_BYTES,
+        metavar="N",
+        help=f"refuse an archive that unpacks to more than N bytes (default {MAX_UNPACKED_BYTES}) "
+        f"or more than {MAX_FILES} files",
+    )
     fetch.add_argument("--force", action="store_true", help="import and export again even when up to date")
     for sub in (listing, fetch):
         sub.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return parser
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a positive integer")
+    return value
 
 
 def _list(as_json: bool) -> int:
@@ -87,7 +113,7 @@ def _list(as_json: bool) -> int:
 
 def _fetch(args: argparse.Namespace) -> int:
     from export.onnx_export import ExportError, VerificationError, format_cases, images_in
-    from export.weights import WeightsError, fetch_model
+    from export.weights import Limits, WeightsError, fetch_model
     from model.checkpoint import CheckpointError
 
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")  # TF C++ INFO/WARNING lines
@@ -103,6 +129,7 @@ def _fetch(args: argparse.Namespace) -> int:
             verify_images=verify_images,
             force=args.force,
             int8=args.quantize == "int8",
+            limits=Limits(args.max_download_bytes, args.max_unpacked_bytes),
         )
     except VerificationError as exc:
         sys.stdout.write(format_cases(exc.cases) + "\n")

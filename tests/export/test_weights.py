@@ -263,10 +263,10 @@ def test_a_drive_id_that_is_no_file_is_fetched_as_a_folder(
     """gdown's folder download itself needs Google Drive; here it writes what it would, as gdown does."""
     model = BY_NAME[NAME]
 
-    def not_a_file(url: str, dest: Path, *, drive: bool = False) -> None:
+    def not_a_file(url: str, dest: Path, *, drive: bool = False, max_bytes: int = 0) -> None:
         raise weights._NotAFile("Failed to retrieve file url")
 
-    def folder(folder_id: str, dest: Path) -> None:
+    def folder(folder_id: str, dest: Path, max_bytes: int = 0) -> None:
         assert folder_id == model.drive_id
         (dest / "CS_K").mkdir(parents=True)
         (dest / "CS_K" / "checkpoint").write_text(f'model_checkpoint_path: "model-{STEP}"\n')
