@@ -9,6 +9,7 @@ import math
 from collections.abc import Iterator
 from pathlib import Path
 
+import httpx
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
@@ -31,7 +32,7 @@ from service.maps.codec import (
 )
 from service.maps.quantity import Quantity
 from service.settings import Settings
-from tests.service.live import png_bytes, wait_for
+from tests.service.live import live_app, model_settings, png_bytes, wait_for
 
 MAPS = arrays(
     np.float32,
@@ -140,3 +141,116 @@ def test_query_parameters_are_200_or_422_with_a_string_detail(
         return
     focal_px = float(response.headers["x-mrm-focal-px"])
     assert math.isfinite(focal_px) and 0 < focal_px <= 1e9
+
+
+# the v2 request parser, over real HTTP: whatever the body, a 200 or a 4xx with a strict-JSON body
+
+
+def _strict_json(text: str) -> object:
+    def refuse(name: str) -> None:
+        raise AssertionError(f"non-standard JSON constant {name}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+@pytest.fixture(scope="module")
+def v2_live(model_path: Path) -> Iterator[str]:
+    settings = model_settings(model_path, warmup_runs=0, max_pixels=4096, queue_size=4)
+    with live_app(settings) as live:
+        assert wait_for(lambda: httpx.get(f"{live.base_url}/readyz").status_code == 200, 60)
+        yield live.base_url
+
+
+_SCALARS = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(-(2**70), 2**70),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.text(max_size=12),
+)
+_VALUES = st.recursive(_SCALARS, lambda inner: st.lists(inner, max_size=4), max_leaves=20)
+_SHAPES = st.lists(st.integers(-2, 40), max_size=5) | st.just([1, 16, 16, 3]) | st.just([1])
+_DATA = st.one_of(
+    _VALUES,
+    st.lists(st.integers(-1, 256), min_size=768, max_size=768),  # a 16x16 RGB image, some values off range
+    st.lists(st.binary(max_size=64).map(lambda b: base64.b64encode(b).decode()), max_size=2),
+)
+_PARAMETERS = st.dictionaries(
+    st.sampled_from(["quantity", "focal_px", "binary_data_output", "binary_data_size", "x"]),
+    _SCALARS,
+    max_size=3,
+)
+_INPUTS = st.fixed_dictionaries(
+    {
+        "name": st.sampled_from(["image", "image_bytes", "other"]),
+        "datatype": st.sampled_from(["UINT8", "BYTES", "FP32", ""]),
+        "shape": _SHAPES,
+    },
+    optional={"data": _DATA, "parameters": _PARAMETERS},
+)
+_ANY_DOCUMENTS = st.fixed_dictionaries(
+    {"inputs": st.lists(_INPUTS, max_size=2)},
+    optional={
+        "id": st.text(max_size=300),
+        "parameters": _PARAMETERS,
+        "outputs": st.lists(
+            st.fixed_dictionaries(
+                {"name": st.sampled_from(["disparity", "depth", "x"])}, optional={"parameters": _PARAMETERS}
+            ),
+            max_size=3,
+        ),
+    },
+)
+_VALID_IMAGE = {"name": "image", "datatype": "UINT8", "shape": [1, 16, 16, 3], "data": [7] * 768}
+#: A valid image with fuzzed parameters and outputs: what reaches inference and the encoder.
+_IMAGE_DOCUMENTS = st.fixed_dictionaries(
+    {"inputs": st.just([_VALID_IMAGE]), "parameters": _PARAMETERS},
+    optional={
+        "id": st.text(max_size=300),
+        "outputs": st.lists(
+            st.fixed_dictionaries({"name": st.sampled_from(["disparity", "depth"])}), max_size=2
+        ),
+    },
+)
+_DOCUMENTS = _ANY_DOCUMENTS | _IMAGE_DOCUMENTS
+
+
+def _check_v2_answer(response: httpx.Response) -> None:
+    assert response.status_code == 200 or 400 <= response.status_code < 500, response.text
+    if response.headers.get("content-type", "").startswith("application/json"):
+        document = _strict_json(response.text)
+        if response.status_code >= 400:
+            assert isinstance(document, dict) and isinstance(document["error"], str)
+            assert len(document["error"]) <= 500 and "\n" not in document["error"]
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=list(HealthCheck))
+@given(document=_DOCUMENTS)
+def test_v2_json_requests_are_200_or_4xx_with_strict_json(v2_live: str, document: dict[str, object]) -> None:
+    body = json.dumps(document).encode()  # Python writes NaN / Infinity: the server must refuse them itself
+    _check_v2_answer(httpx.post(f"{v2_live}/v2/models/monoresmatch/infer", content=body, timeout=60))
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=list(HealthCheck))
+@given(
+    document=_DOCUMENTS,
+    binary=st.binary(max_size=1024) | st.just(bytes(768)),
+    length=st.one_of(st.none(), st.integers(-5, 5000).map(str), st.text(max_size=8)),
+)
+def test_v2_binary_requests_are_200_or_4xx_with_strict_json(
+    v2_live: str, document: dict[str, object], binary: bytes, length: str | None
+) -> None:
+    header = json.dumps(document).encode()
+    headers = {"Inference-Header-Content-Length": str(len(header)) if length is None else length}
+    if (
+        not headers["Inference-Header-Content-Length"].isascii()
+        or not headers["Inference-Header-Content-Length"].isprintable()
+    ):
+        headers["Inference-Header-Content-Length"] = str(len(header))
+    response = httpx.post(
+        f"{v2_live}/v2/models/monoresmatch/infer",
+        content=header + binary,
+        headers={**headers, "Content-Type": "application/octet-stream"},
+        timeout=60,
+    )
+    _check_v2_answer(response)
