@@ -165,7 +165,8 @@ def encode_map(
 def encode_png16(values: np.ndarray) -> bytes:
     """16-bit single-channel PNG: round(value * 256) clipped to 0..65535; invalid (<= 0, non-finite) -> 0."""
     valid = np.isfinite(values) & (values > 0)
-    scaled = np.where(valid, values, 0.0) * PNG_SCALE
+    with np.errstate(over="ignore"):  # a value past 2^120 overflows to inf here, then clips like any other
+        scaled = np.where(valid, values, 0.0) * PNG_SCALE
     png16 = np.rint(np.clip(scaled, 0, _PNG_MAX)).astype(np.uint16)
     return png16_bytes(png16)
 

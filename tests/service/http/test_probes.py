@@ -8,6 +8,7 @@ import base64
 import hashlib
 import json
 import socket
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -17,6 +18,9 @@ import numpy as np
 import pytest
 
 from service.http.docs import SRI
+from service.maps.codec import encode_png16
+from service.maps.pointcloud import Intrinsics, point_cloud
+from service.maps.quantity import disparity_to_depth
 from service.params import FOCAL_PX, MAX_DEPTH_M, PRINCIPAL_POINT_PX
 from tests.service.conftest import ServerProcess, ready_server, start_server
 from tests.service.live import png_bytes, read_all
@@ -288,3 +292,17 @@ def test_a_head_under_the_cap_is_served_and_keep_alive_counts_each_head(server: 
             while not answer.endswith(b"}"):
                 answer += sock.recv(65536)
             assert answer.startswith(b"HTTP/1.1 200 OK"), answer
+
+
+def test_extreme_maps_encode_without_numpy_warnings() -> None:
+    """Warnings would reach stderr (and break MRM_LOG_FORMAT=json): the arithmetic is silent and finite."""
+    tiny = np.full((4, 4), 1e-44, np.float32)  # a subnormal disparity: depth overflows float32
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        png = encode_png16(np.full((4, 4), 3e38, np.float32))
+        depth = disparity_to_depth(tiny, FOCAL_PX.high, 0.54)
+        camera = Intrinsics(FOCAL_PX.high, FOCAL_PX.high, 0.0, 0.0)
+        points = point_cloud(tiny, np.zeros((4, 4, 3), np.uint8), camera, 0.54, MAX_DEPTH_M.high)
+    assert png.startswith(b"\x89PNG")
+    assert np.all(depth == 0)  # invalid, not inf
+    assert len(points) == 0  # past any max_depth
