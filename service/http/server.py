@@ -35,6 +35,7 @@ FD_RESERVE = 64
 RESOURCE_ERRNOS = frozenset({errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM})
 RESOURCE_LOG_INTERVAL_S = 10.0
 HEAD_END = b"\r\n\r\n"
+REQUEST_LINE_BYTES = 256  # kept of a head's start: enough of the request line to see its path
 #: After a 431, how long the rest of the client's head is read and dropped before the socket closes, s.
 DRAIN_S = 1.0
 
@@ -104,9 +105,12 @@ def install_resource_error_filter() -> None:
             handler.addFilter(ResourceErrorFilter())
 
 
-def _raw_response(status: int, reason: str, detail: str, extra: tuple[str, ...] = ()) -> bytes:
-    """A complete HTTP/1.1 JSON error response that closes the connection (written without h11)."""
-    body = json.dumps({"detail": detail}).encode("utf-8")
+def _raw_response(
+    status: int, reason: str, detail: str, extra: tuple[str, ...] = (), key: str = "detail"
+) -> bytes:
+    """A complete HTTP/1.1 JSON error response that closes the connection (written without h11); `key` is
+    the protocol's error field (`detail` for /v1, `error` for /v2)."""
+    body = json.dumps({key: detail}).encode("utf-8")
     lines = [
         f"HTTP/1.1 {status} {reason}",
         "content-type: application/json",
@@ -129,11 +133,22 @@ class HeadCounter:
         self._seen = 0
         self._tail = b""  # the last 3 bytes seen, for a blank line split across reads
         self._done = False
+        self.start = b""  # the head's first bytes: the request line, for the protocol of the error body
+
+    @property
+    def error_key(self) -> str:
+        """`error` when the request line names a /v2 path (the Open Inference Protocol's field), else `detail`."""
+        parts = self.start.split(b" ", 2)
+        return (
+            "error" if len(parts) > 1 and (parts[1] == b"/v2" or parts[1].startswith(b"/v2/")) else "detail"
+        )
 
     def feed(self, data: bytes) -> bool:
         """Whether the head is still within `max_bytes` after `data` (True once it has ended within it)."""
         if self._done:
             return True
+        if len(self.start) < REQUEST_LINE_BYTES:
+            self.start = (self.start + data)[:REQUEST_LINE_BYTES]
         window = self._tail + data
         end = window.find(HEAD_END)
         if end >= 0:
@@ -191,7 +206,8 @@ class GuardedH11Protocol(H11Protocol):
         self._refused = True
         self._disarm_header_deadline()
         detail = f"request head larger than max_header_bytes={self.max_header_bytes}"
-        self.transport.write(_raw_response(431, "Request Header Fields Too Large", detail))
+        reason = "Request Header Fields Too Large"
+        self.transport.write(_raw_response(431, reason, detail, key=self._head.error_key))
         if self.transport.can_write_eof():
             self.transport.write_eof()
         self.loop.call_later(DRAIN_S, self.transport.close)

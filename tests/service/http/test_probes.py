@@ -254,8 +254,8 @@ def test_v2_bytes_input_with_huge_base64_error_stays_short(server: ServerProcess
 # the header cap, however the head arrives
 
 
-def _head(header_bytes: int) -> bytes:
-    return (f"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Big: {'a' * header_bytes}\r\n\r\n").encode("ascii")
+def _head(header_bytes: int, path: str = "/healthz") -> bytes:
+    return (f"GET {path} HTTP/1.1\r\nHost: x\r\nX-Big: {'a' * header_bytes}\r\n\r\n").encode("ascii")
 
 
 def _status_line(sock: socket.socket) -> bytes:
@@ -306,3 +306,13 @@ def test_extreme_maps_encode_without_numpy_warnings() -> None:
     assert png.startswith(b"\x89PNG")
     assert np.all(depth == 0)  # invalid, not inf
     assert len(points) == 0  # past any max_depth
+
+
+@pytest.mark.parametrize(("path", "key"), [("/v1/model", "detail"), ("/v2/health/ready", "error")])
+def test_the_431_body_has_the_protocols_error_field(server: ServerProcess, path: str, key: str) -> None:
+    port = int(server.base_url.rsplit(":", 1)[1])
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
+        sock.sendall(_head(30 * 1024, path))
+        answer = read_all(sock, timeout_s=10)
+    assert answer.startswith(b"HTTP/1.1 431 ")
+    assert "max_header_bytes" in strict_json(answer.partition(b"\r\n\r\n")[2])[key]
