@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import io
 import os
+import resource
+import signal
 import struct
 import subprocess
 import sys
@@ -137,3 +139,26 @@ def test_a_device_or_fifo_source_is_refused_at_once(tmp_path: Path, kind: str) -
     assert done.stderr.strip().splitlines() == [
         f"mrm-weights: error: --source {source}: not a regular file or a folder (a device, FIFO or socket)"
     ]
+
+
+def test_a_write_failure_while_unpacking_names_the_archive(tmp_path: Path) -> None:
+    """A file-size limit (as a full disk or a quota would) stops the unpack: one line, naming the archive."""
+    path = tmp_path / "fits.zip"
+    path.write_bytes(_zip({"CS_K/model-1.data-00000-of-00001": bytes(4 << 20)}))
+
+    def limit_file_size() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # EFBIG instead of being killed
+        resource.setrlimit(resource.RLIMIT_FSIZE, (1 << 20, 1 << 20))
+
+    done = subprocess.run(
+        [str(WEIGHTS_CLI), "fetch", NAME, "--source", str(path), "--output-dir", str(tmp_path / "models")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "XDG_CACHE_HOME": str(tmp_path / "xdg")},
+        preexec_fn=limit_file_size,
+    )
+    assert done.returncode == 1, done.stderr
+    last = done.stderr.strip().splitlines()[-1]
+    assert last.startswith("mrm-weights: error: file fits.zip: unpacking failed: "), done.stderr
+    assert "Traceback" not in done.stderr
