@@ -198,10 +198,10 @@ def test_no_redirect_reflects_the_host_header(server: ServerProcess) -> None:
         assert response.status_code == 404, path
 
 
-# 503 while loading
+# 503 without a model (loading or failed: the same answer path)
 
 
-def test_v2_while_loading_is_503_with_retry_after(tmp_path: Path) -> None:
+def test_v2_without_a_model_is_503_with_retry_after(tmp_path: Path) -> None:
     proc = start_server(tmp_path, "--model", str(tmp_path / "absent.onnx"))
     try:
         response = proc.wait_until("/v2/health/ready", 503)
