@@ -223,7 +223,9 @@ class InferenceServicer(service_pb2_grpc.GRPCInferenceServiceServicer):
 
         async with state.limiter.admit():
             job = partial(process, request, session, settings.max_pixels, settings.max_output_bytes)
-            result = await state.limiter.run(job, gone)
+            # the image is parsed in the slot: the deadline rule assumes the network size, as REST v2 does
+            net_pixels = session.info.net_height * session.info.net_width
+            result = await state.limiter.run(job, gone, pixels=net_pixels)
         response, timings = result.value.response, result.value.timings
         state.metrics.inference_latency.observe(timings.inference_s)
         state.metrics.observe_stages(timings.decode_s, timings.inference_s, timings.encode_s)
