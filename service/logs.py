@@ -53,7 +53,9 @@ class JsonFormatter(logging.Formatter):
 
 
 def configure_logging(log_format: LogFormat) -> None:
-    """Give every root handler (a stderr one if there is none) the request-id filter and `log_format`."""
+    """Give every root handler (a stderr one if there is none) the request-id filter and `log_format`, and
+    route Python warnings through logging, so an unforeseen warning is one formatted line, not raw stderr."""
+    logging.captureWarnings(True)
     root = logging.getLogger()
     if not root.handlers:
         root.addHandler(logging.StreamHandler(sys.stderr))

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import io
 import json
 import logging
 import sys
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -120,4 +122,21 @@ def test_configure_logging_sets_filter_and_format_on_root_handlers() -> None:
         configure_logging("text")
         assert handler.formatter is not None and "%(request_id)s" in (handler.formatter._fmt or "")
     finally:
+        logging.captureWarnings(False)
         root.handlers = saved
+
+
+def test_configure_logging_turns_a_python_warning_into_one_json_line() -> None:
+    root = logging.getLogger()
+    stream = io.StringIO()
+    saved = root.handlers[:]
+    root.handlers = [logging.StreamHandler(stream)]
+    try:
+        configure_logging("json")
+        warnings.warn_explicit("overflow in cast", RuntimeWarning, "probe.py", 1)
+    finally:
+        logging.captureWarnings(False)
+        root.handlers = saved
+    (line,) = stream.getvalue().splitlines()
+    record = json.loads(line)
+    assert record["logger"] == "py.warnings" and "overflow in cast" in record["message"]
