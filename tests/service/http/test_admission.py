@@ -27,9 +27,11 @@ from service.settings import Settings
 from tests.service.conftest import NET_SIZE
 from tests.service.live import live_app, model_settings, png_bytes, wait_for
 
-#: The sleep added to each inference, s, and the timeout: two queued runs fit (1.5 s), a third would not (2.0 s).
-SLOW_RUN_S = 0.5
-TIMEOUT_S = 1.7
+#: The sleep added to each inference, s, and the timeout: one queued run behind the running one fits (2 s), a
+#: second would not (3 s). The timeout sits half a run from both, so a run may be 0.25 s slower than expected
+#: (a loaded machine) without turning an admitted request into a 504.
+SLOW_RUN_S = 1.0
+TIMEOUT_S = 2.5
 
 
 def slow_loader(settings: Settings) -> DepthSession:
