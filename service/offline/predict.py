@@ -3,22 +3,27 @@
 Each input `DIR/name.ext` gives `OUTPUT_DIR/name_<quantity>.<png|npy|json>` (`..._colormap.png` for the
 preview, `name_points.ply` for a point cloud), written atomically. A video input (`service.offline.video`, needs
 opencv-python-headless) gives `name_<quantity>.mp4` with `--format mp4` (the input beside the colour-mapped map,
-2W x H, same frame rate) or `name/000000.npy`, ... with `--format npy`. A file that cannot be read or decoded is reported on stderr and skipped; the
-exit status is 1 if any input failed, 0 otherwise. The last line gives the images/s over the whole run;
-`--jobs N` is the throughput mode (`service.offline.throughput`).
+2W x H, same frame rate) or `name/000000.npy`, ... with `--format npy`.
+
+A batch that finishes: an input that fails (unreadable, over --max-bytes, not an image, a truncated video, an
+output that cannot be written) is one line on stderr and the run goes on. The exit status is 0 when every
+input was written (or already there), 1 when any failed or a pattern matched nothing, 2 for a usage error;
+after failures the last line on stderr says "N of M inputs failed" and stdout lists them, one a line. Outputs that exist are complete (atomic writes)
+and are skipped, so a re-run resumes; `--overwrite` recomputes them. `--shard K/N` (0-based K) keeps the
+inputs whose 0-based index i in the sorted listing satisfies i % N == K, so N jobs of a cluster array split
+the inputs with no coordination. `--jobs N` is the throughput mode (`service.offline.throughput`),
+`--engine ray` runs on a Ray cluster (`service.offline.ray_engine`).
 """
 
 from __future__ import annotations
 
 import argparse
-import glob
 import logging
 import os
 import sys
-import tempfile
 import time
-from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 
@@ -31,6 +36,8 @@ from service.maps.answer import Camera, MapRequest, check_request, predict_maps,
 from service.maps.codec import OutputFormat, decode_image
 from service.maps.pointcloud import DEFAULT_MAX_DEPTH_M, Intrinsics, check_camera
 from service.maps.quantity import Quantity
+from service.offline.atomic import write_atomically
+from service.offline.inputs import ALL, Shard, expand_inputs, parse_shard, shown
 from service.offline.throughput import ordered_map
 from service.offline.video import VIDEO_SUFFIXES, is_video, video_to_mp4, video_to_npy
 from service.settings import PROVIDERS, Settings
@@ -39,6 +46,19 @@ PROG = "mrm-predict"
 IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff"})
 #: The --format of video inputs only: a side-by-side video (`service.offline.video`).
 MP4 = "mp4"
+#: The file extension of each image output format (what `render` encodes).
+EXTENSIONS = {
+    OutputFormat.PNG: ".png",
+    OutputFormat.NPY: ".npy",
+    OutputFormat.JSON: ".json",
+    OutputFormat.COLORMAP: ".png",
+    OutputFormat.PLY: ".ply",
+}
+ENGINES = ("local", "ray")
+#: Exit status when any input failed or a pattern matched nothing (2 is a usage error).
+EXIT_FAILED = 1
+#: Per-input errors: reported, counted, and the run goes on.
+INPUT_ERRORS = (ImageError, OSError)
 
 log = logging.getLogger(__name__)
 
@@ -51,13 +71,29 @@ class PredictOptions:
     max_pixels: int
     #: `--format mp4`: videos become side-by-side videos (request.fmt is then COLORMAP)
     mp4: bool = False
+    #: images larger than this on disk are refused before they are read (videos are streamed)
+    max_bytes: int = Settings.model_fields["max_upload_bytes"].default
+
+
+@dataclass(frozen=True)
+class Item:
+    """One input and the file (or, for a video's frames, the folder) it is written to."""
+
+    source: Path
+    output: Path
+    #: why the item cannot be computed (another input already takes its output), or None
+    clash: str | None = None
 
 
 def build_parser() -> argparse.ArgumentParser:
     defaults = Settings.model_fields
     parser = OneLineArgumentParser(prog=PROG, description=__doc__.splitlines()[0] if __doc__ else None)
     parser.add_argument(
-        "inputs", nargs="+", metavar="INPUT", help="image files, folders (not recursive) or globs"
+        "inputs",
+        nargs="+",
+        metavar="INPUT",
+        help="image or video files, folders (not recursive) or globs (** is recursive, without entering "
+        "directory symlinks)",
     )
     parser.add_argument("--model", type=Path, required=True, help="exported ONNX model")
     parser.add_argument("--output-dir", type=Path, required=True, help="where the maps are written")
@@ -106,28 +142,39 @@ def build_parser() -> argparse.ArgumentParser:
         default=defaults["max_pixels"].default,
         help="skip larger images (width x height)",
     )
+    parser.add_argument(
+        "--max-bytes",
+        type=int,
+        default=defaults["max_upload_bytes"].default,
+        help="skip larger image files, bytes (default: the service's max_upload_bytes)",
+    )
+    parser.add_argument("--shard", type=parse_shard, help="process only shard K (0-based) of N, e.g. 0/4")
+    parser.add_argument("--overwrite", action="store_true", help="recompute inputs whose outputs exist")
+    parser.add_argument(
+        "--engine", choices=ENGINES, default="local", help="local (default) or ray (Ray Data)"
+    )
+    parser.add_argument(
+        "--ray-address", help="ray: the cluster to join (default: RAY_ADDRESS, or a new local instance)"
+    )
+    parser.add_argument(
+        "--actors", type=int, default=1, help="ray: actors, one model session each (default 1)"
+    )
     return parser
 
 
-def expand_inputs(patterns: Iterable[str]) -> tuple[list[Path], list[str]]:
-    """(image paths in order, without duplicates; patterns that matched nothing)."""
-    found: dict[Path, None] = {}
-    unmatched: list[str] = []
-    for pattern in patterns:
-        path = Path(pattern)
-        if path.is_dir():
-            suffixes = IMAGE_SUFFIXES | VIDEO_SUFFIXES
-            matches = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in suffixes)
-        elif path.is_file():
-            matches = [path]
-        elif glob.has_magic(pattern):
-            matches = sorted(Path(p) for p in glob.glob(pattern, recursive=True) if Path(p).is_file())
-        else:
-            matches = []
-        if not matches:
-            unmatched.append(pattern)
-        found.update(dict.fromkeys(matches))
-    return list(found), unmatched
+def read_input(source: Path, max_bytes: int) -> bytes:
+    """The bytes of `source`; ImageError if its size (from stat, before reading) exceeds `max_bytes`.
+
+    Reads at most max_bytes + 1 bytes, so a file that grows after the stat is refused too, never read
+    whole. Raises OSError for an unreadable file."""
+    size = source.stat().st_size
+    if size > max_bytes:
+        raise ImageError(f"{size} bytes exceeds --max-bytes={max_bytes}")
+    with source.open("rb") as stream:
+        data = stream.read(max_bytes + 1)
+    if len(data) > max_bytes:
+        raise ImageError(f"more than --max-bytes={max_bytes} bytes")
+    return data
 
 
 def output_name(source: Path, options: PredictOptions, extension: str) -> str:
@@ -138,80 +185,92 @@ def output_name(source: Path, options: PredictOptions, extension: str) -> str:
     return f"{source.stem}_{request.quantity.value}{suffix}{extension}"
 
 
-def write_atomically(path: Path, data: bytes) -> None:
-    """Write `data` to `path` through a temporary file in the same folder and os.replace."""
-    handle, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, "wb") as tmp:
-            tmp.write(data)
-        os.replace(tmp_name, path)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
+def output_path(source: Path, output_dir: Path, options: PredictOptions) -> Path:
+    """Where `source` is written: a file, or the folder of a video's `.npy` frames."""
+    if not is_video(source):
+        return output_dir / output_name(source, options, EXTENSIONS[options.request.fmt])
+    if options.mp4:
+        return output_dir / f"{source.stem}_{options.request.quantity.value}.mp4"
+    return output_dir / source.stem
 
 
 def predict_file(session: DepthSession, source: Path, options: PredictOptions) -> tuple[bytes, str]:
     """Decode -> predict -> encode one file: (encoded bytes, extension). Raises ImageError, OSError."""
-    image = decode_image(source.read_bytes(), max_pixels=options.max_pixels)
+    image = decode_image(read_input(source, options.max_bytes), max_pixels=options.max_pixels)
     disp_px, uncertainty_px = predict_maps(session, image, options.request)
     encoded = render(image, disp_px, uncertainty_px, options.request, session.info).encoded
     return encoded.body, encoded.extension
 
 
-def predict_video(session: DepthSession, source: Path, output_dir: Path, options: PredictOptions) -> str:
-    """A video into output_dir (`service.offline.video`); returns the name written. Raises ImageError, OSError."""
+def predict_video(session: DepthSession, source: Path, output: Path, options: PredictOptions) -> None:
+    """A video to `output` (`service.offline.video`). Raises ImageError, OSError."""
     request = options.request
     if options.mp4:
-        name = f"{source.stem}_{request.quantity.value}.mp4"
-        video_to_mp4(session, source, output_dir / name, request, options.max_pixels)
-        return name
+        video_to_mp4(session, source, output, request, options.max_pixels)
+        return
     if request.fmt is not OutputFormat.NPY:
         raise ImageError(f"a video takes --format {MP4} or npy, not {request.fmt.value}")
-    video_to_npy(session, source, output_dir / source.stem, request, options.max_pixels)
-    return source.stem
+    video_to_npy(session, source, output, request, options.max_pixels)
 
 
-def _predict_source(
-    session: DepthSession, options: PredictOptions, output_dir: Path, source: Path
-) -> tuple[bytes, str] | str:
-    """An image's encoded (body, extension), or the name a video was written under. Raises ImageError, OSError."""
-    if is_video(source):
-        return predict_video(session, source, output_dir, options)
+def process(session: DepthSession, options: PredictOptions, item: Item) -> None:
+    """The whole work of one input, shared by the local and the Ray engine: predict, write atomically.
+
+    Raises ImageError or OSError (a per-input failure); nothing is left at `item.output` then."""
+    if is_video(item.source):
+        predict_video(session, item.source, item.output, options)
+        return
     if options.mp4:
         raise ImageError(f"--format {MP4} takes videos, not images")
-    return predict_file(session, source, options)
+    body, _ = predict_file(session, item.source, options)
+    write_atomically(item.output, body)
+
+
+def describe(exc: Exception) -> str:
+    """A per-input error as one line: the service's detail, or an OSError's reason and the name it concerns."""
+    if isinstance(exc, ImageError):
+        return shown(exc.detail)
+    if isinstance(exc, OSError) and exc.strerror:
+        names = [shown(f) for f in (exc.filename, exc.filename2) if f is not None]
+        return ": ".join([exc.strerror, *names])
+    return shown(exc)
+
+
+@dataclass
+class Outcome:
+    """What a run did: the items written, the inputs that failed (with why), the items skipped as done."""
+
+    written: int = 0
+    done: int = 0
+    failures: list[tuple[Path, str]] = field(default_factory=list)
+
+    def fail(self, source: Path, reason: str) -> None:
+        self.failures.append((source, reason))
+        tqdm.write(f"{PROG}: skipped {shown(source)}: {reason}", file=sys.stderr)
+
+
+def plan(sources: Sequence[Path], output_dir: Path, options: PredictOptions) -> list[Item]:
+    """One item per source, in order; a source whose output an earlier one takes gets a `clash`."""
+    owners: dict[Path, Path] = {}
+    items = []
+    for source in sources:
+        output = output_path(source, output_dir, options)
+        owner = owners.setdefault(output, source)
+        clash = None if owner == source else f"output {shown(output.name)} already written for {shown(owner)}"
+        items.append(Item(source, output, clash))
+    return items
 
 
 def run(
-    session: DepthSession, sources: Sequence[Path], output_dir: Path, options: PredictOptions, jobs: int = 1
-) -> int:
-    """Predict every source into output_dir, `jobs` files at once (`service.offline.throughput`); returns the number
-    of failures (each reported on stderr)."""
-    failures = 0
-    written: dict[str, Path] = {}
-    outcomes = ordered_map(
-        partial(_predict_source, session, options, output_dir), sources, jobs, (ImageError, OSError)
-    )
-    for source, outcome in tqdm(outcomes, desc=PROG, unit="input", total=len(sources), file=sys.stderr):
-        if isinstance(outcome, Exception):
-            failures += 1
-            tqdm.write(f"{PROG}: skipped {source}: {getattr(outcome, 'detail', outcome)}", file=sys.stderr)
-            continue
-        if isinstance(outcome, str):  # a video, already written
-            written[outcome] = source
-            continue
-        body, extension = outcome
-        name = output_name(source, options, extension)
-        if name in written:
-            failures += 1
-            tqdm.write(
-                f"{PROG}: skipped {source}: output {name} already written for {written[name]}",
-                file=sys.stderr,
-            )
-            continue
-        write_atomically(output_dir / name, body)
-        written[name] = source
-    return failures
+    session: DepthSession, items: Sequence[Item], options: PredictOptions, outcome: Outcome, jobs: int = 1
+) -> None:
+    """Process every item, `jobs` at once (`service.offline.throughput`), into `outcome`."""
+    results = ordered_map(partial(process, session, options), items, jobs, INPUT_ERRORS)
+    for item, result in tqdm(results, desc=PROG, unit="input", total=len(items), file=sys.stderr):
+        if isinstance(result, Exception):
+            outcome.fail(item.source, describe(result))
+        else:
+            outcome.written += 1
 
 
 def _map_request(args: argparse.Namespace) -> MapRequest:
@@ -237,31 +296,90 @@ def throughput_note(images: int, seconds: float) -> str:
     return f" in {seconds:.1f} s ({rate:.2f} images/s)"
 
 
+def _check_counts(args: argparse.Namespace) -> None:
+    for flag, value in (("--jobs", args.jobs), ("--actors", args.actors), ("--max-bytes", args.max_bytes)):
+        if value < 1:
+            fail(PROG, f"{flag} must be at least 1, got {value}", exit_code=2)
+
+
+def select(items: Sequence[Item], shard: Shard, overwrite: bool, outcome: Outcome) -> list[Item]:
+    """The items of `shard` still to compute (all of them with `overwrite`); counts the rest as done."""
+    selected = [item for i, item in enumerate(items) if i % shard.n == shard.k]
+    for item in selected:
+        if item.clash is not None:
+            outcome.fail(item.source, item.clash)
+    todo = [
+        item for item in selected if item.clash is None and (overwrite or not os.path.lexists(item.output))
+    ]
+    outcome.done = len(selected) - len(todo) - len(outcome.failures)
+    if shard != ALL or outcome.done:
+        sys.stderr.write(
+            f"{PROG}: {len(selected)} inputs in shard {shard} of {len(items)}; "
+            f"{outcome.done} already done, {len(todo)} to compute\n"
+        )
+    return todo
+
+
+def _local(args: argparse.Namespace, todo: Sequence[Item], options: PredictOptions, outcome: Outcome) -> None:
+    """Load the session here and run the items on it; exits 1 with one line for a bad model."""
+    try:
+        session = load_session(
+            args.model, SessionConfig(provider=args.provider, threads=args.threads, streams=args.jobs)
+        )
+        check_request(options.request, session)
+    except (ModelLoadError, UnsupportedParameterError) as exc:
+        fail(PROG, exc.detail)
+    run(session, todo, options, outcome, args.jobs)
+
+
+def _ray(args: argparse.Namespace, todo: Sequence[Item], options: PredictOptions, outcome: Outcome) -> None:
+    from service.offline.ray_engine import RayEngineError, run_ray
+
+    config = SessionConfig(provider=args.provider, threads=args.threads)
+    try:
+        failures = run_ray(todo, options, args.model, config, args.ray_address, args.actors)
+    except RayEngineError as exc:
+        fail(PROG, exc.detail)
+    for source, reason in failures:
+        outcome.fail(source, reason)
+    outcome.written = len(todo) - len(failures)
+
+
+def report(outcome: Outcome, total: int, unmatched: Sequence[str]) -> int:
+    """The closing line on stderr, and the failed inputs on stdout, one a line (escaped by `shown`), for a
+    retry list; returns the exit status (0, or EXIT_FAILED)."""
+    failures = outcome.failures
+    if failures:
+        sys.stderr.write(f"{PROG}: {len(failures)} of {total} inputs failed (listed on stdout)\n")
+        sys.stdout.writelines(
+            f"{shown(source)}\n" for source, _ in sorted(failures, key=lambda f: os.fsencode(f[0]))
+        )
+    return EXIT_FAILED if failures or unmatched else 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of `mrm-predict`; returns 1 if any input failed (bad arguments exit 2, a bad model 1)."""
     args = build_parser().parse_args(argv)
     setup_logging()
-    if args.jobs < 1:
-        fail(PROG, f"--jobs must be at least 1, got {args.jobs}", exit_code=2)
-    options = PredictOptions(_map_request(args), args.max_pixels, mp4=args.output_format == MP4)
-    sources, unmatched = expand_inputs(args.inputs)
+    _check_counts(args)
+    options = PredictOptions(_map_request(args), args.max_pixels, args.output_format == MP4, args.max_bytes)
+    sources, unmatched = expand_inputs(args.inputs, IMAGE_SUFFIXES | VIDEO_SUFFIXES)
     for pattern in unmatched:
-        sys.stderr.write(f"{PROG}: no image matches {pattern}\n")
+        sys.stderr.write(f"{PROG}: no image matches {shown(pattern)}\n")
     if not sources:
         fail(PROG, "no input images", exit_code=2)
     try:
-        config = SessionConfig(provider=args.provider, threads=args.threads, streams=args.jobs)
-        session = load_session(args.model, config)
-        check_request(options.request, session)
         args.output_dir.mkdir(parents=True, exist_ok=True)
-    except (ModelLoadError, UnsupportedParameterError) as exc:
-        fail(PROG, exc.detail)
     except OSError as exc:
-        fail(PROG, f"cannot create {args.output_dir}: {exc}")
+        fail(PROG, f"cannot create {shown(args.output_dir)}: {describe(exc)}")
+    outcome = Outcome()
+    todo = select(plan(sources, args.output_dir, options), args.shard or ALL, args.overwrite, outcome)
+    total = len(todo) + len(outcome.failures)
     start = time.perf_counter()
-    failed = run(session, sources, args.output_dir, options, args.jobs)
+    if todo:
+        (_ray if args.engine == "ray" else _local)(args, todo, options, outcome)
     sys.stderr.write(
-        f"{PROG}: wrote {len(sources) - failed} of {len(sources)} maps to {args.output_dir}"
-        f"{throughput_note(len(sources), time.perf_counter() - start)}\n"
+        f"{PROG}: wrote {outcome.written} of {total} maps to {shown(args.output_dir)}"
+        f"{throughput_note(len(todo), time.perf_counter() - start)}\n"
     )
-    return 1 if failed or unmatched else 0
+    return report(outcome, total, unmatched)

@@ -6,7 +6,10 @@
 - npy: `OUTPUT_DIR/<stem>/000000.npy`, ... one float32 (H, W) map per frame.
 
 Nothing half-written: the video goes to a temporary file and the frames to a temporary folder in OUTPUT_DIR,
-renamed at the end; a decode error removes them. OpenCV (`opencv-python-headless`, the `video` extra) is
+renamed at the end; a decode error removes them. A video that ends before the frame count its container
+declares (a truncated file) is an error too: fewer frames decoded than declared. FFmpeg's own log lines
+(thousands for a damaged stream) are kept off stderr: OPENCV_FFMPEG_LOGLEVEL=-8 (quiet) unless the user set
+it, before OpenCV opens its first video. OpenCV (`opencv-python-headless`, the `video` extra) is
 imported here only, so the service and image prediction run without it.
 """
 
@@ -15,7 +18,6 @@ from __future__ import annotations
 import os
 import shutil
 import sys
-import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
@@ -28,11 +30,15 @@ from service.engine.session import DepthSession
 from service.errors import ImageError
 from service.maps.answer import MapRequest, default_focal, predict_maps, quantity_map, render
 from service.maps.codec import colorize
+from service.offline.atomic import create_temporary_file, make_temporary_dir, replace_dir
+from service.offline.inputs import shown
 
 VIDEO_SUFFIXES = frozenset({".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm"})
 MP4_FOURCC = "mp4v"
 #: Frames per second written when the container does not say (0 or NaN).
 FALLBACK_FPS = 25.0
+#: FFmpeg's av_log level for OpenCV's capture: AV_LOG_QUIET; the failure is reported as one line instead.
+FFMPEG_LOGLEVEL = "-8"
 
 
 class VideoError(ImageError):
@@ -45,6 +51,8 @@ def is_video(path: Path) -> bool:
 
 def import_cv2() -> ModuleType:
     """OpenCV, or VideoError saying which package to install."""
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", FFMPEG_LOGLEVEL)
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "SILENT")
     try:
         import cv2
     except ImportError as exc:
@@ -69,14 +77,24 @@ def _open(cv2: ModuleType, source: Path) -> tuple[Any, float, int | None]:
     """(capture, frames per second, frame count or None); VideoError if OpenCV cannot open it."""
     capture = cv2.VideoCapture(str(source))
     if not capture.isOpened():
-        raise VideoError(f"cannot open {source.name}: corrupt or unsupported video")
+        raise VideoError(f"cannot open {shown(source.name)}: corrupt or unsupported video")
     fps = float(capture.get(cv2.CAP_PROP_FPS))
     count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
     return capture, fps if fps > 0 else FALLBACK_FPS, count if count > 0 else None
 
 
 def _progress(source: Path, total: int | None) -> tqdm:
-    return tqdm(total=total, desc=source.name, unit="frame", file=sys.stderr, leave=False)
+    return tqdm(total=total, desc=shown(source.name), unit="frame", file=sys.stderr, leave=False)
+
+
+def _check_complete(source: Path, count: int, declared: int | None) -> None:
+    """VideoError unless frames were decoded, and as many as the container declares (when it does)."""
+    if count == 0:
+        raise VideoError(f"no frame could be decoded from {shown(source.name)}: corrupt or unsupported video")
+    if declared is not None and count < declared:
+        raise VideoError(
+            f"decoded {count} of the {declared} frames {shown(source.name)} declares: truncated or corrupt video"
+        )
 
 
 def video_to_mp4(
@@ -85,9 +103,10 @@ def video_to_mp4(
     """Write the side-by-side video of `source` to `output` (module docstring); returns the frame count."""
     cv2 = import_cv2()
     capture, fps, total = _open(cv2, source)
-    handle, tmp_name = tempfile.mkstemp(dir=output.parent, prefix=f".{output.stem}.", suffix=output.suffix)
+    handle, tmp = create_temporary_file(output, output.suffix)  # VideoWriter then writes to the name
     os.close(handle)
-    writer = None
+    tmp_name = str(tmp)
+    writer: Any = None
     count = 0
     try:
         with _progress(source, total) as bar:
@@ -97,15 +116,14 @@ def video_to_mp4(
                     fourcc = cv2.VideoWriter_fourcc(*MP4_FOURCC)
                     writer = cv2.VideoWriter(tmp_name, fourcc, fps, (2 * width, height))
                     if not writer.isOpened():
-                        raise VideoError(f"OpenCV cannot write {MP4_FOURCC} video to {output.name}")
+                        raise VideoError(f"OpenCV cannot write {MP4_FOURCC} video to {shown(output.name)}")
                 disp_px, uncertainty_px = predict_maps(session, rgb, request)
                 focal = default_focal(request, session.info, width)
                 values = quantity_map(disp_px, uncertainty_px, request.quantity, focal, session.info)
                 writer.write(np.concatenate([rgb, colorize(values)], axis=1)[..., ::-1])
                 count += 1
                 bar.update()
-        if writer is None:
-            raise VideoError(f"no frame could be decoded from {source.name}: corrupt or unsupported video")
+        _check_complete(source, count, total)
         writer.release()
         os.replace(tmp_name, output)
     finally:
@@ -119,12 +137,11 @@ def video_to_mp4(
 def video_to_npy(
     session: DepthSession, source: Path, folder: Path, request: MapRequest, max_pixels: int
 ) -> int:
-    """Write one `.npy` per frame of `source` into the new folder `folder`; returns the frame count."""
+    """Write one `.npy` per frame of `source` into `folder` (replacing a folder there); returns the frame
+    count."""
     cv2 = import_cv2()
-    if folder.exists():
-        raise VideoError(f"{folder} already exists: remove it, or choose another --output-dir")
     capture, _, total = _open(cv2, source)
-    tmp = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}."))
+    tmp = make_temporary_dir(folder)
     count = 0
     try:
         with _progress(source, total) as bar:
@@ -134,9 +151,8 @@ def video_to_npy(
                 (tmp / f"{count:06d}.npy").write_bytes(body)
                 count += 1
                 bar.update()
-        if count == 0:
-            raise VideoError(f"no frame could be decoded from {source.name}: corrupt or unsupported video")
-        os.replace(tmp, folder)
+        _check_complete(source, count, total)
+        replace_dir(tmp, folder)
     finally:
         capture.release()
         shutil.rmtree(tmp, ignore_errors=True)

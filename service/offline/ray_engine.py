@@ -1,0 +1,133 @@
+"""`mrm-predict --engine ray`: the same per-input work (`service.offline.predict.process`) on a Ray cluster.
+
+Ray Data reads the list of inputs and runs `map_batches` with an actor class: each actor loads one model
+session (`service.engine.session.load_session`, the local engine's factory) and writes the outputs itself,
+the same files the local engine writes, so the cluster's nodes need the model, the inputs and the output
+folder at the same paths (a shared file system). Why actors and not tasks: a session takes seconds to
+load and is then reused for every input the actor gets. Paths travel as bytes (`os.fsencode`): a file
+name need not be UTF-8, and Arrow strings must be. `ray` is imported here only, so the rest of the
+service runs without it (the `ray` extra).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
+from types import ModuleType
+from typing import TYPE_CHECKING, Any
+
+from service.engine.session import SessionConfig, load_session
+from service.errors import ModelLoadError, UnsupportedParameterError
+from service.maps.answer import check_request
+
+if TYPE_CHECKING:
+    from service.offline.predict import Item, PredictOptions
+
+
+class RayEngineError(Exception):
+    """Ray is missing or the cluster cannot run the job (one-line `detail`)."""
+
+    def __init__(self, detail: str) -> None:
+        super().__init__(detail)
+        self.detail = detail
+
+
+def import_ray() -> ModuleType:
+    """Ray with Ray Data, or RayEngineError saying which package to install."""
+    try:
+        import ray
+        import ray.data  # Ray Data is a separate extra of ray
+    except ImportError as exc:
+        raise RayEngineError(
+            "--engine ray needs Ray Data: pip install 'ray[data]>=2.9' (or monoresmatch[ray])"
+        ) from exc
+    return ray
+
+
+class Predictor:
+    """A Ray Data actor: one session, then `process` on each input of every batch it is given.
+
+    A batch is {"source": bytes paths, "output": bytes paths}; the answer is {"source": the same,
+    "error": "" where the input was written, else the one-line reason}."""
+
+    def __init__(self, model: str, config: SessionConfig, options: PredictOptions) -> None:
+        self.session = load_session(Path(model), config)
+        check_request(options.request, self.session)
+        self.options = options
+
+    def __call__(self, batch: dict[str, Any]) -> dict[str, list[Any]]:
+        from service.offline.predict import INPUT_ERRORS, Item, describe, process
+
+        errors = []
+        for source, output in zip(batch["source"], batch["output"], strict=True):
+            item = Item(Path(os.fsdecode(source)), Path(os.fsdecode(output)))
+            try:
+                process(self.session, self.options, item)
+                errors.append("")
+            except INPUT_ERRORS as exc:
+                errors.append(describe(exc))
+        return {"source": list(batch["source"]), "error": errors}
+
+
+def _init(ray: ModuleType, address: str | None, actors: int) -> None:
+    """Join `address` (or RAY_ADDRESS), or start a local instance with a CPU for each actor."""
+    if ray.is_initialized():
+        return
+    quiet: dict[str, Any] = {"logging_level": logging.WARNING, "include_dashboard": False}
+    if address is None and "RAY_ADDRESS" not in os.environ:
+        quiet["num_cpus"] = max(actors, os.cpu_count() or 1)
+    try:
+        ray.init(address=address, **quiet)
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        raise RayEngineError(f"cannot start or join Ray at {address or 'local'}: {exc}") from exc
+
+
+def _threads(config: SessionConfig, actors: int) -> SessionConfig:
+    """`--threads 0` on Ray: the cores split between the actors (a node runs all of them, locally)."""
+    if config.threads:
+        return config
+    return replace(config, threads=max(1, (os.cpu_count() or 1) // actors))
+
+
+def run_ray(
+    items: Sequence[Item],
+    options: PredictOptions,
+    model: Path,
+    config: SessionConfig,
+    address: str | None,
+    actors: int,
+) -> list[tuple[Path, str]]:
+    """Process `items` on `actors` Ray actors; returns the (input, reason) of each one that failed, in input
+    order. Raises RayEngineError (no Ray, no cluster, a model the actors cannot load)."""
+    ray = import_ray()
+    _init(ray, address, actors)
+    context = ray.data.DataContext.get_current()
+    context.enable_progress_bars = False
+    rows = [{"source": os.fsencode(item.source), "output": os.fsencode(item.output)} for item in items]
+    dataset = ray.data.from_items(rows).map_batches(
+        Predictor,
+        fn_constructor_kwargs={"model": str(model), "config": _threads(config, actors), "options": options},
+        batch_size=1,
+        concurrency=actors,
+        num_cpus=1,
+        batch_format="numpy",
+    )
+    try:
+        answers = dataset.take_all()
+    except ray.exceptions.RayError as exc:
+        raise RayEngineError(_cause(exc)) from exc
+    reasons = {os.fsdecode(row["source"]): str(row["error"]) for row in answers}
+    return [(item.source, reasons[str(item.source)]) for item in items if reasons.get(str(item.source))]
+
+
+def _cause(exc: BaseException) -> str:
+    """The one-line reason behind a Ray error: the model's own error where an actor could not load it."""
+    cause: BaseException | None = exc
+    while cause is not None:
+        if isinstance(cause, (ModelLoadError, UnsupportedParameterError)):
+            return cause.detail
+        cause = cause.__cause__
+    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
