@@ -23,7 +23,7 @@ import os
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
 
@@ -320,22 +320,29 @@ def select(items: Sequence[Item], shard: Shard, overwrite: bool, outcome: Outcom
     return todo
 
 
-def _local(args: argparse.Namespace, todo: Sequence[Item], options: PredictOptions, outcome: Outcome) -> None:
-    """Load the session here and run the items on it; exits 1 with one line for a bad model."""
+def _load(model: Path, config: SessionConfig, options: PredictOptions) -> DepthSession:
+    """The model's session, checked against the request; exits 1 with one line for a bad model."""
     try:
-        session = load_session(
-            args.model, SessionConfig(provider=args.provider, threads=args.threads, streams=args.jobs)
-        )
+        session = load_session(model, config)
         check_request(options.request, session)
     except (ModelLoadError, UnsupportedParameterError) as exc:
         fail(PROG, exc.detail)
-    run(session, todo, options, outcome, args.jobs)
+    return session
+
+
+def _local(args: argparse.Namespace, todo: Sequence[Item], options: PredictOptions, outcome: Outcome) -> None:
+    """Load the session here and run the items on it, `--jobs` at once."""
+    config = SessionConfig(provider=args.provider, threads=args.threads, streams=args.jobs)
+    run(_load(args.model, config, options), todo, options, outcome, args.jobs)
 
 
 def _ray(args: argparse.Namespace, todo: Sequence[Item], options: PredictOptions, outcome: Outcome) -> None:
+    """Run the items on Ray actors (`service.offline.ray_engine`); exits 1 with one line if Ray cannot."""
     from service.offline.ray_engine import RayEngineError, run_ray
 
     config = SessionConfig(provider=args.provider, threads=args.threads)
+    # the model is checked here first: an actor that cannot load it dies inside Ray, with pages of traces
+    _load(args.model, replace(config, threads=1), options)
     try:
         failures = run_ray(todo, options, args.model, config, args.ray_address, args.actors)
     except RayEngineError as exc:

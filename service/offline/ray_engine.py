@@ -13,11 +13,15 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
+import warnings
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 from types import ModuleType
 from typing import TYPE_CHECKING, Any
+
+from tqdm import tqdm
 
 from service.engine.session import SessionConfig, load_session
 from service.errors import ModelLoadError, UnsupportedParameterError
@@ -76,7 +80,11 @@ def _init(ray: ModuleType, address: str | None, actors: int) -> None:
     """Join `address` (or RAY_ADDRESS), or start a local instance with a CPU for each actor."""
     if ray.is_initialized():
         return
-    quiet: dict[str, Any] = {"logging_level": logging.WARNING, "include_dashboard": False}
+    quiet: dict[str, Any] = {
+        "logging_level": logging.WARNING,
+        "include_dashboard": False,
+        "log_to_driver": False,
+    }
     if address is None and "RAY_ADDRESS" not in os.environ:
         quiet["num_cpus"] = max(actors, os.cpu_count() or 1)
     try:
@@ -104,22 +112,34 @@ def run_ray(
     order. Raises RayEngineError (no Ray, no cluster, a model the actors cannot load)."""
     ray = import_ray()
     _init(ray, address, actors)
-    context = ray.data.DataContext.get_current()
-    context.enable_progress_bars = False
+    logging.getLogger("ray.data").setLevel(logging.ERROR)  # its INFO plan and the "progress bars off" note
+    ray.data.DataContext.get_current().enable_progress_bars = False
     rows = [{"source": os.fsencode(item.source), "output": os.fsencode(item.output)} for item in items]
-    dataset = ray.data.from_items(rows).map_batches(
-        Predictor,
-        fn_constructor_kwargs={"model": str(model), "config": _threads(config, actors), "options": options},
-        batch_size=1,
-        concurrency=actors,
-        num_cpus=1,
-        batch_format="numpy",
-    )
+    with warnings.catch_warnings():
+        # max_restarts=0 through the only hook 2.9 .. 2.61 share (deprecated in 2.61): a restartable actor gets
+        # an error line from Ray's core for every run, and a lost actor is better a failed run, which resumes
+        warnings.filterwarnings("ignore", message=".*ray_remote_args_fn.*")
+        dataset = ray.data.from_items(rows, override_num_blocks=len(rows)).map_batches(
+            Predictor,
+            fn_constructor_kwargs={
+                "model": str(model),
+                "config": _threads(config, actors),
+                "options": options,
+            },
+            batch_size=1,
+            compute=ray.data.ActorPoolStrategy(size=actors),
+            num_cpus=1,
+            ray_remote_args_fn=lambda: {"max_restarts": 0},
+            batch_format="numpy",
+        )
+    reasons: dict[str, str] = {}
     try:
-        answers = dataset.take_all()
+        for row in tqdm(
+            dataset.iter_rows(), desc="mrm-predict", unit="input", total=len(items), file=sys.stderr
+        ):
+            reasons[os.fsdecode(row["source"])] = str(row["error"])
     except ray.exceptions.RayError as exc:
         raise RayEngineError(_cause(exc)) from exc
-    reasons = {os.fsdecode(row["source"]): str(row["error"]) for row in answers}
     return [(item.source, reasons[str(item.source)]) for item in items if reasons.get(str(item.source))]
 
 
