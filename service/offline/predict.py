@@ -81,6 +81,8 @@ class Item:
 
     source: Path
     output: Path
+    #: the output is a folder (a video's `.npy` frames), not a file
+    folder: bool = False
     #: why the item cannot be computed (another input already takes its output), or None
     clash: str | None = None
 
@@ -257,7 +259,7 @@ def plan(sources: Sequence[Path], output_dir: Path, options: PredictOptions) -> 
         output = output_path(source, output_dir, options)
         owner = owners.setdefault(output, source)
         clash = None if owner == source else f"output {shown(output.name)} already written for {shown(owner)}"
-        items.append(Item(source, output, clash))
+        items.append(Item(source, output, is_video(source) and not options.mp4, clash))
     return items
 
 
@@ -302,15 +304,19 @@ def _check_counts(args: argparse.Namespace) -> None:
             fail(PROG, f"{flag} must be at least 1, got {value}", exit_code=2)
 
 
+def is_done(item: Item) -> bool:
+    """The item's output is there: complete, since it is only ever renamed into place whole. Something else
+    in its place (a directory where a file goes) is not done: writing it fails, and says why."""
+    return item.output.is_dir() if item.folder else item.output.is_file()
+
+
 def select(items: Sequence[Item], shard: Shard, overwrite: bool, outcome: Outcome) -> list[Item]:
     """The items of `shard` still to compute (all of them with `overwrite`); counts the rest as done."""
     selected = [item for i, item in enumerate(items) if i % shard.n == shard.k]
     for item in selected:
         if item.clash is not None:
             outcome.fail(item.source, item.clash)
-    todo = [
-        item for item in selected if item.clash is None and (overwrite or not os.path.lexists(item.output))
-    ]
+    todo = [item for item in selected if item.clash is None and (overwrite or not is_done(item))]
     outcome.done = len(selected) - len(todo) - len(outcome.failures)
     if shard != ALL or outcome.done:
         sys.stderr.write(
