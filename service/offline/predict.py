@@ -263,7 +263,7 @@ def plan(sources: Sequence[Path], output_dir: Path, options: PredictOptions) -> 
     return items
 
 
-def run(
+def run_items(
     session: DepthSession, items: Sequence[Item], options: PredictOptions, outcome: Outcome, jobs: int = 1
 ) -> None:
     """Process every item, `jobs` at once (`service.offline.throughput`), into `outcome`."""
@@ -273,6 +273,17 @@ def run(
             outcome.fail(item.source, describe(result))
         else:
             outcome.written += 1
+
+
+def run(
+    session: DepthSession, sources: Sequence[Path], output_dir: Path, options: PredictOptions, jobs: int = 1
+) -> int:
+    """Predict every source into output_dir (outputs there are recomputed), `jobs` at once; returns the number
+    of failures (each reported on stderr)."""
+    outcome = Outcome()
+    items = select(plan(sources, output_dir, options), ALL, True, outcome)
+    run_items(session, items, options, outcome, jobs)
+    return len(outcome.failures)
 
 
 def _map_request(args: argparse.Namespace) -> MapRequest:
@@ -339,7 +350,7 @@ def _load(model: Path, config: SessionConfig, options: PredictOptions) -> DepthS
 def _local(args: argparse.Namespace, todo: Sequence[Item], options: PredictOptions, outcome: Outcome) -> None:
     """Load the session here and run the items on it, `--jobs` at once."""
     config = SessionConfig(provider=args.provider, threads=args.threads, streams=args.jobs)
-    run(_load(args.model, config, options), todo, options, outcome, args.jobs)
+    run_items(_load(args.model, config, options), todo, options, outcome, args.jobs)
 
 
 def _ray(args: argparse.Namespace, todo: Sequence[Item], options: PredictOptions, outcome: Outcome) -> None:
