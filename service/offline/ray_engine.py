@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from service.engine.session import SessionConfig, load_session
 from service.errors import ModelLoadError, UnsupportedParameterError
-from service.maps.answer import check_request
+from service.maps.pipeline import check_request
 
 if TYPE_CHECKING:
     from service.offline.predict import Item, PredictOptions
