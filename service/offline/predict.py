@@ -8,11 +8,12 @@ opencv-python-headless) gives `name_<quantity>.mp4` with `--format mp4` (the inp
 A batch that finishes: an input that fails (unreadable, over --max-bytes, not an image, a truncated video, an
 output that cannot be written) is one line on stderr and the run goes on. The exit status is 0 when every
 input was written (or already there), 1 when any failed or a pattern matched nothing, 2 for a usage error;
-after failures the last line on stderr says "N of M inputs failed" and stdout lists them, one a line. Outputs that exist are complete (atomic writes)
-and are skipped, so a re-run resumes; `--overwrite` recomputes them. `--shard K/N` (0-based K) keeps the
-inputs whose 0-based index i in the sorted listing satisfies i % N == K, so N jobs of a cluster array split
-the inputs with no coordination. `--jobs N` is the throughput mode (`service.offline.throughput`),
-`--engine ray` runs on a Ray cluster (`service.offline.ray_engine`).
+after failures the last line on stderr says "N of M inputs failed" and stdout lists them, one a line (names
+escaped by `service.offline.inputs.shown`, as everywhere mrm-predict prints one). Outputs that exist are
+complete (atomic writes) and are skipped, so a re-run resumes; `--overwrite` recomputes them. `--shard K/N`
+(0-based K) keeps the inputs whose 0-based index i in the sorted listing satisfies i % N == K, so N jobs of a
+cluster array split the inputs with no coordination. `--jobs N` is the throughput mode
+(`service.offline.throughput`), `--engine ray` runs on a Ray cluster (`service.offline.ray_engine`).
 """
 
 from __future__ import annotations
