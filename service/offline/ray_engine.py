@@ -85,7 +85,7 @@ def _init(ray: ModuleType, address: str | None, actors: int) -> None:
         "include_dashboard": False,
         "log_to_driver": False,
     }
-    if address is None and "RAY_ADDRESS" not in os.environ:
+    if address == "local" or (address is None and "RAY_ADDRESS" not in os.environ):
         quiet["num_cpus"] = max(actors, os.cpu_count() or 1)
     try:
         ray.init(address=address, **quiet)
