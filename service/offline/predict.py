@@ -229,7 +229,8 @@ def process(session: DepthSession, options: PredictOptions, item: Item) -> None:
 
 
 def describe(exc: Exception) -> str:
-    """A per-input error as one line: the service's detail, or an OSError's reason and the name it concerns."""
+    """A per-input error as one line, escaped by `shown` (here only: the messages hold raw names): the service's
+    detail, or an OSError's reason and the names it concerns."""
     if isinstance(exc, ImageError):
         return shown(exc.detail)
     if isinstance(exc, OSError) and exc.strerror:

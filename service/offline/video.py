@@ -77,7 +77,7 @@ def _open(cv2: ModuleType, source: Path) -> tuple[Any, float, int | None]:
     """(capture, frames per second, frame count or None); VideoError if OpenCV cannot open it."""
     capture = cv2.VideoCapture(str(source))
     if not capture.isOpened():
-        raise VideoError(f"cannot open {shown(source.name)}: corrupt or unsupported video")
+        raise VideoError(f"cannot open {source.name}: corrupt or unsupported video")
     fps = float(capture.get(cv2.CAP_PROP_FPS))
     count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
     return capture, fps if fps > 0 else FALLBACK_FPS, count if count > 0 else None
@@ -90,10 +90,10 @@ def _progress(source: Path, total: int | None) -> tqdm:
 def _check_complete(source: Path, count: int, declared: int | None) -> None:
     """VideoError unless frames were decoded, and as many as the container declares (when it does)."""
     if count == 0:
-        raise VideoError(f"no frame could be decoded from {shown(source.name)}: corrupt or unsupported video")
+        raise VideoError(f"no frame could be decoded from {source.name}: corrupt or unsupported video")
     if declared is not None and count < declared:
         raise VideoError(
-            f"decoded {count} of the {declared} frames {shown(source.name)} declares: truncated or corrupt video"
+            f"decoded {count} of the {declared} frames {source.name} declares: truncated or corrupt video"
         )
 
 
@@ -116,7 +116,7 @@ def video_to_mp4(
                     fourcc = cv2.VideoWriter_fourcc(*MP4_FOURCC)
                     writer = cv2.VideoWriter(tmp_name, fourcc, fps, (2 * width, height))
                     if not writer.isOpened():
-                        raise VideoError(f"OpenCV cannot write {MP4_FOURCC} video to {shown(output.name)}")
+                        raise VideoError(f"OpenCV cannot write {MP4_FOURCC} video to {output.name}")
                 values = quantity_map(predict(session, rgb, request), request.quantity)
                 writer.write(np.concatenate([rgb, colorize(values)], axis=1)[..., ::-1])
                 count += 1

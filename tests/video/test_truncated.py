@@ -91,3 +91,13 @@ def test_video_outputs_resume_and_overwrite(model: Path, tmp_path: Path) -> None
     assert sorted(p.name for p in out.iterdir()) == ["whole", "whole_disparity.mp4"]
     assert len(list((out / "whole").iterdir())) == FRAMES
     assert stat.S_IMODE((out / "whole_disparity.mp4").stat().st_mode) == 0o644
+
+
+def test_a_videos_odd_name_is_escaped_once(model: Path, truncated: Path, tmp_path: Path) -> None:
+    odd = tmp_path / "cut\n\x1b[2J.mp4"
+    odd.write_bytes(truncated.read_bytes())
+    done = run_predict(odd, "--model", model, "--format", "npy", "--output-dir", tmp_path / "out")
+    assert done.returncode == 1 and "\x1b[2J" not in done.stderr  # (tqdm moves its cursor with ESC [A)
+    (line,) = [line for line in done.stderr.splitlines() if line.startswith("mrm-predict: skipped")]
+    assert line.endswith("frames cut\\n\\x1b[2J.mp4 declares: truncated or corrupt video")
+    assert done.stdout == f"{tmp_path}/cut\\n\\x1b[2J.mp4\n"
