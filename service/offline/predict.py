@@ -149,7 +149,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-bytes",
         type=int,
         default=defaults["max_upload_bytes"].default,
-        help="skip larger image files, bytes (default: the service's max_upload_bytes)",
+        help="skip larger image files, checked before reading, bytes (default %(default)s: the service's "
+        "max_upload_bytes; videos are streamed)",
     )
     parser.add_argument("--shard", type=parse_shard, help="process only shard K (0-based) of N, e.g. 0/4")
     parser.add_argument("--overwrite", action="store_true", help="recompute inputs whose outputs exist")
