@@ -11,7 +11,10 @@
 - npy: `OUTPUT_DIR/<stem>/000000.npy`, ... one float32 (H, W) map per frame.
 
 Nothing half-written: the video goes to a temporary file and the frames to a temporary folder in OUTPUT_DIR,
-renamed at the end; a decode error removes them. OpenCV (`opencv-python-headless`, the `video` extra) is
+renamed at the end; a decode error removes them. A video that ends before the frame count its container
+declares (a truncated file) is an error too: fewer frames decoded than declared. FFmpeg's own log lines
+(thousands for a damaged stream) are kept off stderr: OPENCV_FFMPEG_LOGLEVEL=-8 (quiet) unless the user set
+it, before OpenCV opens its first video. OpenCV (`opencv-python-headless`, the `video` extra) is
 imported here only, so the service and image prediction run without it.
 """
 
@@ -34,11 +37,15 @@ from service.engine.session import DepthSession
 from service.errors import ImageError
 from service.maps.codec import colorize, valid_range
 from service.maps.pipeline import FocalSource, MapRequest, predict, quantity_map, render
+from service.offline.atomic import create_temporary_file, make_temporary_dir, replace_dir
+from service.offline.inputs import shown
 
 VIDEO_SUFFIXES = frozenset({".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm"})
 MP4_FOURCC = "mp4v"
 #: Frames per second written when the container does not say (0 or NaN).
 FALLBACK_FPS = 25.0
+#: FFmpeg's av_log level for OpenCV's capture: AV_LOG_QUIET; the failure is reported as one line instead.
+FFMPEG_LOGLEVEL = "-8"
 
 
 class VideoError(ImageError):
@@ -51,6 +58,8 @@ def is_video(path: Path) -> bool:
 
 def import_cv2() -> ModuleType:
     """OpenCV, or VideoError saying which package to install."""
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", FFMPEG_LOGLEVEL)
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "SILENT")
     try:
         import cv2
     except ImportError as exc:
@@ -82,7 +91,17 @@ def _open(cv2: ModuleType, source: Path) -> tuple[Any, float, int | None]:
 
 
 def _progress(source: Path, total: int | None) -> tqdm:
-    return tqdm(total=total, desc=source.name, unit="frame", file=sys.stderr, leave=False)
+    return tqdm(total=total, desc=shown(source.name), unit="frame", file=sys.stderr, leave=False)
+
+
+def _check_complete(source: Path, count: int, declared: int | None) -> None:
+    """VideoError unless frames were decoded, and as many as the container declares (when it does)."""
+    if count == 0:
+        raise VideoError(f"no frame could be decoded from {source.name}: corrupt or unsupported video")
+    if declared is not None and count < declared:
+        raise VideoError(
+            f"decoded {count} of the {declared} frames {source.name} declares: truncated or corrupt video"
+        )
 
 
 @dataclass(frozen=True)
@@ -128,8 +147,7 @@ def _maps_pass(
                 bar.update()
     finally:
         capture.release()
-    if count == 0:
-        raise VideoError(f"no frame could be decoded from {source.name}: corrupt or unsupported video")
+    _check_complete(source, count, total)
     return count, value_range, focal_source
 
 
@@ -169,8 +187,9 @@ def video_to_mp4(
 ) -> VideoSummary:
     """Write the side-by-side video of `source` to `output` (module docstring)."""
     cv2 = import_cv2()
-    handle, tmp_name = tempfile.mkstemp(dir=output.parent, prefix=f".{output.stem}.", suffix=output.suffix)
+    handle, tmp = create_temporary_file(output, output.suffix)  # VideoWriter then writes to the name
     os.close(handle)
+    tmp_name = str(tmp)
     try:
         with tempfile.TemporaryFile(dir=output.parent, prefix=f".{output.stem}.maps.") as maps:
             count, value_range, focal_source = _maps_pass(session, cv2, source, request, max_pixels, maps)
@@ -185,12 +204,10 @@ def video_to_mp4(
 def video_to_npy(
     session: DepthSession, source: Path, folder: Path, request: MapRequest, max_pixels: int
 ) -> VideoSummary:
-    """Write one `.npy` per frame of `source` into the new folder `folder`."""
+    """Write one `.npy` per frame of `source` into `folder` (replacing a folder there)."""
     cv2 = import_cv2()
-    if folder.exists():
-        raise VideoError(f"{folder} already exists: remove it, or choose another --output-dir")
     capture, _, total = _open(cv2, source)
-    tmp = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}."))
+    tmp = make_temporary_dir(folder)
     count, focal_source = 0, FocalSource.ASSUMED
     try:
         with _progress(source, total) as bar:
@@ -200,9 +217,8 @@ def video_to_npy(
                 focal_source = rendered.focal_source
                 count += 1
                 bar.update()
-        if count == 0:
-            raise VideoError(f"no frame could be decoded from {source.name}: corrupt or unsupported video")
-        os.replace(tmp, folder)
+        _check_complete(source, count, total)
+        replace_dir(tmp, folder)
     finally:
         capture.release()
         shutil.rmtree(tmp, ignore_errors=True)
