@@ -241,10 +241,11 @@ def process(session: DepthSession, options: PredictOptions, item: Item) -> Writt
 
 
 def describe(exc: Exception) -> str:
-    """A per-input error as one line, escaped by `shown` (here only: the messages hold raw names): the service's
-    detail, or an OSError's reason and the names it concerns."""
+    """A per-input error as one line: the service's detail (one line already, names in it escaped by `shown` where
+    it was raised: `service.errors.ServiceError` would fold a raw newline into a space), or an OSError's reason
+    and the names it concerns, escaped here."""
     if isinstance(exc, ImageError):
-        return shown(exc.detail)
+        return exc.detail
     if isinstance(exc, OSError) and exc.strerror:
         names = [shown(f) for f in (exc.filename, exc.filename2) if f is not None]
         return ": ".join([exc.strerror, *names])

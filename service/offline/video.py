@@ -84,7 +84,7 @@ def _open(cv2: ModuleType, source: Path) -> tuple[Any, float, int | None]:
     """(capture, frames per second, frame count or None); VideoError if OpenCV cannot open it."""
     capture = cv2.VideoCapture(str(source))
     if not capture.isOpened():
-        raise VideoError(f"cannot open {source.name}: corrupt or unsupported video")
+        raise VideoError(f"cannot open {shown(source.name)}: corrupt or unsupported video")
     fps = float(capture.get(cv2.CAP_PROP_FPS))
     count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
     return capture, fps if fps > 0 else FALLBACK_FPS, count if count > 0 else None
@@ -97,10 +97,10 @@ def _progress(source: Path, total: int | None) -> tqdm:
 def _check_complete(source: Path, count: int, declared: int | None) -> None:
     """VideoError unless frames were decoded, and as many as the container declares (when it does)."""
     if count == 0:
-        raise VideoError(f"no frame could be decoded from {source.name}: corrupt or unsupported video")
+        raise VideoError(f"no frame could be decoded from {shown(source.name)}: corrupt or unsupported video")
     if declared is not None and count < declared:
         raise VideoError(
-            f"decoded {count} of the {declared} frames {source.name} declares: truncated or corrupt video"
+            f"decoded {count} of the {declared} frames {shown(source.name)} declares: truncated or corrupt video"
         )
 
 
@@ -170,7 +170,9 @@ def _write_pass(
                     tmp_name, cv2.VideoWriter_fourcc(*MP4_FOURCC), fps, (2 * width, height)
                 )
                 if not writer.isOpened():
-                    raise VideoError(f"OpenCV cannot write {MP4_FOURCC} video to {Path(tmp_name).name}")
+                    raise VideoError(
+                        f"OpenCV cannot write {MP4_FOURCC} video to {shown(Path(tmp_name).name)}"
+                    )
             data = maps.read(4 * height * width)
             if len(data) != 4 * height * width:
                 break  # a frame the first pass could not decode: the video ends where the maps do
