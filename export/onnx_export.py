@@ -30,8 +30,6 @@ Identity aliases of deduplicated initializers are replaced by copies (quantizati
 from __future__ import annotations
 
 import hashlib
-import importlib.metadata
-import importlib.resources
 import logging
 import math
 import sys
@@ -40,17 +38,20 @@ import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from export.wrapper import DisparityGraph
+from export.errors import ExportError
+from export.frames import VERIFY_FRAME, packaged_verify_frame, read_rgb
+from export.wrapper import DisparityGraph, UncertaintyGraph
 from model.atomic import atomic_path
 from model.checkpoint import CheckpointError, load_checkpoint, read_checkpoint
+from model.eval.kitti import KITTI_BASELINE_M, KITTI_FOCAL_RATIO
 from model.network import MonoResMatch, build_model
-from model.sizes import DEFAULT_NET_SIZE, SIZE_MULTIPLE
+from model.sizes import DEFAULT_NET_SIZE, check_net_size
 from service import contract
 from service.contract import (
     CPU_EP,
@@ -58,9 +59,11 @@ from service.contract import (
     INPUT_NAME,
     OPENVINO_EP,
     OUTPUT_NAME,
-    UNCERTAINTY_NAME,
     ModelInfo,
 )
+
+if TYPE_CHECKING:
+    from service.settings import Precision
 
 log = logging.getLogger(__name__)
 
@@ -73,17 +76,9 @@ EXPORTER = "torch.onnx.export(dynamo=False) (TorchScript)"
 ABS_TOL_PX = 1e-3
 REL_TOL = 1e-4
 
-#: KITTI defaults for the metadata a server needs to turn disparity into metres (depth = f * B / d).
-KITTI_BASELINE_M = 0.54
-KITTI_FOCAL_RATIO = 721.5377 / 1242.0
+__all__ = ["VERIFY_FRAME", "ExportError", "packaged_verify_frame", "read_rgb"]  # re-exported, used by callers
 
-#: The KITTI frame shipped in `export/verify_data` (package data) for the default verification.
-VERIFY_FRAME = "000046_10.png"
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".tif", ".tiff")
-
-
-class ExportError(RuntimeError):
-    """The export cannot be done or did not verify (one-line reason)."""
 
 
 class VerificationError(ExportError):
@@ -156,13 +151,6 @@ class NetworkSource:
     train_focal_ratio: float
 
 
-def package_version() -> str:
-    try:
-        return importlib.metadata.version("monoresmatch")
-    except importlib.metadata.PackageNotFoundError:
-        return "0+unknown"
-
-
 def file_sha256(path: Path) -> str:
     digest = hashlib.sha256()
     with open(path, "rb") as handle:
@@ -224,7 +212,7 @@ def build_metadata(
 ) -> dict[str, str]:
     """The `mrm.*` metadata_props (all strings) of `service.contract`."""
     return {
-        contract.META_VERSION: package_version(),
+        contract.META_VERSION: contract.package_version(),
         contract.META_TRAINED: contract.format_bool(source.trained),
         contract.META_CHECKPOINT_SHA256: source.checkpoint_sha256,
         contract.META_NET_HEIGHT: str(net_size[0]),
@@ -245,12 +233,15 @@ def _checked_extra_metadata(extra: Mapping[str, str], built: Mapping[str, str]) 
     return dict(extra)
 
 
-def output_names(graph: DisparityGraph) -> list[str]:
+Graph = DisparityGraph | UncertaintyGraph
+
+
+def output_names(graph: Graph) -> list[str]:
     """The graph outputs `graph` is exported with, in the order its forward returns them."""
-    return [OUTPUT_NAME, UNCERTAINTY_NAME] if graph.uncertainty else [OUTPUT_NAME]
+    return list(graph.outputs)
 
 
-def export_onnx(graph: DisparityGraph, path: Path, opset: int) -> None:
+def export_onnx(graph: Graph, path: Path, opset: int) -> None:
     """Trace `graph` to `path` with the TorchScript exporter (input/output names, `DYNAMIC_AXES`)."""
     example = torch.zeros(1, 375, 1242, 3, dtype=torch.uint8)
     names = [INPUT_NAME, *output_names(graph)]
@@ -313,37 +304,13 @@ def check_contract(path: Path, provider: str = CPU_EP) -> ModelInfo:
     """The service's own load checks on the model at `path` (`service.contract.check_io` on its inputs and
     outputs as onnxruntime sees them on `provider`, `parse_metadata` on its metadata); `ExportError` (one
     line) if it fails. An int8 model loads on the OpenVINO EP only."""
-    import onnxruntime as ort
+    from service.engine.session import inspect_model, open_exact
+    from service.errors import ModelLoadError
 
-    if provider == CPU_EP:
-        options = ort.SessionOptions()
-        options.log_severity_level = 3
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
-        session = ort.InferenceSession(str(path), options, providers=[CPU_EP])
-    else:
-        session = make_session(path, provider)
     try:
-        contract.check_io(
-            contract.tensor_specs(session.get_inputs()), contract.tensor_specs(session.get_outputs())
-        )
-        return contract.parse_metadata(session.get_modelmeta().custom_metadata_map)
-    except contract.ContractError as exc:
+        return inspect_model(path) if provider == CPU_EP else open_exact(path, provider).info
+    except ModelLoadError as exc:
         raise ExportError(f"the model breaks the service's contract: {exc}; nothing written") from exc
-
-
-def read_rgb(path: Path) -> np.ndarray:
-    """(H, W, 3) uint8 RGB of an image file (alpha dropped, grey expanded)."""
-    import cv2
-
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise ExportError(f"cannot read image {path}")
-    return np.ascontiguousarray(bgr[:, :, ::-1])
-
-
-def packaged_verify_frame() -> Path:
-    """The shipped KITTI frame (`VERIFY_FRAME`) as a file inside the installed package."""
-    return Path(str(importlib.resources.files("export").joinpath("verify_data").joinpath(VERIFY_FRAME)))
 
 
 def default_verification_images() -> list[tuple[str, np.ndarray]]:
@@ -375,31 +342,22 @@ def _providers_to_verify() -> list[str]:
     return [CPU_EP] + ([OPENVINO_EP] if OPENVINO_EP in available_providers() else [])
 
 
-def make_session(path: Path, provider: str, precision: str = "f32") -> Any:
-    """An onnxruntime session on exactly `provider`; OpenVINO on its CPU device as the service runs it
-    (`service.engine.openvino.provider_options`, precision hint `precision`, all cores); fails if it does not load."""
-    import onnxruntime as ort
+def make_session(path: Path, provider: str, precision: Precision = "f32") -> Any:
+    """The raw onnxruntime session of the service's factory (`service.engine.session.open_exact`) on exactly
+    `provider`, all cores, OpenVINO's precision hint `precision`; ExportError (one line) if it does not start."""
+    from service.engine.session import SessionConfig, one_line, open_exact
 
-    from service.engine.openvino import add_openvino, provider_options
-    from service.engine.session import available_cores
-
-    options = ort.SessionOptions()
-    options.log_severity_level = 3
-    if provider == OPENVINO_EP:
-        add_openvino(options, provider_options(available_cores(), precision))
-        session = ort.InferenceSession(str(path), options)
-    else:
-        session = ort.InferenceSession(str(path), options, providers=[provider])
-    if session.get_providers()[0] != provider:
-        raise ExportError(f"onnxruntime did not start {provider} (got {session.get_providers()})")
-    return session
+    try:
+        return open_exact(path, provider, SessionConfig(precision=precision)).ort_session
+    except Exception as exc:  # onnxruntime raises its own exception types (Fail, InvalidProtobuf, ...)
+        raise ExportError(f"onnxruntime did not start {provider}: {one_line(exc)}") from exc
 
 
-def _torch_outputs(graph: DisparityGraph, batch: np.ndarray) -> list[np.ndarray]:
+def _torch_outputs(graph: Graph, batch: np.ndarray) -> list[np.ndarray]:
     """The PyTorch module's outputs for a batch, in `output_names` order."""
     with torch.no_grad():
         result = graph(torch.from_numpy(batch))
-    return [t.numpy() for t in (result if isinstance(result, tuple) else (result,))]
+    return [t.numpy() for t in ((result,) if isinstance(result, torch.Tensor) else result)]
 
 
 def _max_abs_diff(name: str, provider: str, got: np.ndarray, expected: np.ndarray) -> float:
@@ -413,7 +371,7 @@ def _max_abs_diff(name: str, provider: str, got: np.ndarray, expected: np.ndarra
 
 
 def verify(
-    path: Path, graph: DisparityGraph, images: Sequence[tuple[str, np.ndarray]], providers: Sequence[str]
+    path: Path, graph: Graph, images: Sequence[tuple[str, np.ndarray]], providers: Sequence[str]
 ) -> tuple[VerificationCase, ...]:
     """Run every image through `graph` and through `path` on each provider; the figures, nothing raised.
 
@@ -472,9 +430,10 @@ def format_cases(cases: Sequence[VerificationCase]) -> str:
 
 
 def check_options(net_size: tuple[int, int], opset: int) -> None:
-    net_h, net_w = net_size
-    if net_h <= 0 or net_w <= 0 or net_h % SIZE_MULTIPLE or net_w % SIZE_MULTIPLE:
-        raise ExportError(f"net size must be positive multiples of {SIZE_MULTIPLE}, got {net_h}x{net_w}")
+    try:
+        check_net_size(net_size)
+    except ValueError as exc:
+        raise ExportError(str(exc)) from None
     if not MIN_OPSET <= opset <= MAX_OPSET:
         raise ExportError(f"opset must be in [{MIN_OPSET}, {MAX_OPSET}] (TorchScript exporter), got {opset}")
 
@@ -532,7 +491,9 @@ def export_model(
     if not source.trained:
         log.warning("exporting an UNTRAINED network (%s): mrm.trained=false", source.description)
     images = _verification_images(verify_images)
-    graph = DisparityGraph(network, net_size, flip, uncertainty=flip).eval()
+    graph = (
+        UncertaintyGraph(network, net_size) if flip else DisparityGraph(network, net_size, flip=False)
+    ).eval()
     metadata = build_metadata(source, net_size, flip, opset)
     metadata.update(_checked_extra_metadata(extra_metadata or {}, metadata))
     with atomic_path(output, suffix=".tmp.onnx") as tmp:

@@ -40,11 +40,16 @@ from tqdm import tqdm
 
 from export.weights_registry import ReleasedModel
 from model.atomic import atomic_path, write_bytes_atomic
+from model.sizes import DEFAULT_NET_SIZE
+from service import contract
 
 if TYPE_CHECKING:
     from export.onnx_export import ExportReport
 
 log = logging.getLogger(__name__)
+
+#: The archive an mrm-weights model was made from (a metadata key of its own, beside `service.contract`'s).
+META_SOURCE_SHA256 = "mrm.source_sha256"
 
 #: What gdown fetches for a Drive file id (the README's `open?id=` link names the same file).
 DRIVE_DOWNLOAD_URL = "https://drive.google.com/uc?id={id}"
@@ -379,12 +384,12 @@ def is_up_to_date(
     except Exception:  # any unreadable file is simply not up to date
         return False
     wanted = {
-        "mrm.source_sha256": sha256,
-        "mrm.net_height": str(net_size[0]),
-        "mrm.net_width": str(net_size[1]),
-        "mrm.flip": "true" if flip else "false",
+        META_SOURCE_SHA256: sha256,
+        contract.META_NET_HEIGHT: str(net_size[0]),
+        contract.META_NET_WIDTH: str(net_size[1]),
+        contract.META_FLIP: contract.format_bool(flip),
     }
-    quantized = "mrm.quantization" in props
+    quantized = contract.META_QUANTIZATION in props
     return quantized == int8 and all(props.get(key) == value for key, value in wanted.items())
 
 
@@ -393,7 +398,7 @@ def fetch_model(
     output_dir: Path,
     *,
     source: str | None = None,
-    net_size: tuple[int, int] = (384, 1280),
+    net_size: tuple[int, int] = DEFAULT_NET_SIZE,
     flip: bool = True,
     verify_images: Sequence[Path] | None = None,
     force: bool = False,
@@ -437,7 +442,7 @@ def fetch_model(
                 net_size=net_size,
                 flip=flip,
                 verify_images=verify_images,
-                extra_metadata={"mrm.source_sha256": artefact.sha256},
+                extra_metadata={META_SOURCE_SHA256: artefact.sha256},
             )
             if int8:
                 from export.quantize import quantize_model

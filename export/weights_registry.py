@@ -12,10 +12,10 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from typing import Any
 
-#: KITTI's rig (the camera all eight models were last trained on): baseline in metres and focal length / image
-#: width, as `export.onnx_export.KITTI_BASELINE_M` / `KITTI_FOCAL_RATIO` (torch-free copies, tested equal).
-KITTI_BASELINE_M = 0.54
-KITTI_FOCAL_RATIO = 721.5377 / 1242.0
+from model.eval.kitti import (  # the rig all eight models were last trained on
+    KITTI_BASELINE_M,
+    KITTI_FOCAL_RATIO,
+)
 
 REFERENCE_REPOSITORY = "https://github.com/fabiotosi92/monoResMatch-Tensorflow"
 LICENCE_NOTE = (

@@ -9,8 +9,8 @@ forward(image (N, H, W, 3) uint8 RGB, any N/H/W) -> disparity (N, H, W) float32,
 4. `refined[0]` blended with monodepth's ramp masks (`model.postprocess.FlipBlend`, spec §5);
 5. bilinear back to (H, W) with half-pixel centres (cv2 INTER_LINEAR) and x W / net_w (spec §7).
 
-With `uncertainty=True` (flip only) forward returns (disparity, uncertainty), the second (N, H, W) float32 also
-in pixels of the input image: |d - fliplr(d_flip)|, where d is `refined[0]` of the image and d_flip that of its
+`UncertaintyGraph` (flip only) returns `DisparityAndUncertainty`: the same disparity and an uncertainty,
+(N, H, W) float32 also in pixels of the input image: |d - fliplr(d_flip)|, where d is `refined[0]` of the image and d_flip that of its
 mirror, at the network resolution and *before* the blend (the two maps the blend takes, not the blended one),
 then resized and scaled exactly like the disparity (step 5). This is the "Post" baseline of Poggi et al., "On
 the uncertainty of self-supervised monocular depth estimation" (CVPR 2020), as their `generate_maps.py`
@@ -35,8 +35,7 @@ How the input resize differs from the reference test path. The reference nearest
   (KITTI, enlarged by nearest) is unaffected.
 
 The resize is a product with two (out, in) weight matrices built in the graph (`resize_weights`): exact for
-nearest; 2.4 GMAC for a KITTI frame and 5.2 GMAC for 1920x1080, i.e. 1-2 % of the network's 243 GMAC at
-384x1280 with flip (121 per pass); it grows with the input (~20 GMAC for 12 MP). Nearest
+nearest; its cost grows with the input's size, a small share of the network's at camera sizes. Nearest
 with src = floor(dst * in / out) is not mirror-symmetric for non-integer ratios, so the answer for fliplr(I)
 is the mirror of the answer for I only up to that one-pixel sampling shift; the antialiased resize, identity
 and integer enlargements are symmetric.
@@ -44,11 +43,14 @@ and integer enlargements are symmetric.
 
 from __future__ import annotations
 
+from typing import ClassVar, NamedTuple
+
 import torch
 from torch import Tensor, nn
 
 from model.postprocess import FlipBlend, arange, resize_disparity_to_input
-from model.sizes import DEFAULT_NET_SIZE, SIZE_MULTIPLE
+from model.sizes import DEFAULT_NET_SIZE, check_net_size
+from service.contract import OUTPUT_NAME, UNCERTAINTY_NAME
 
 #: Largest per-axis shrink factor (input size / network size) still resized by nearest neighbour like the
 #: reference; axes that shrink more get the antialiased filter (see the module docstring).
@@ -92,46 +94,73 @@ def resize_to_network(image: Tensor, net_size: tuple[int, int]) -> Tensor:
     return torch.matmul(torch.matmul(rows, image), cols.transpose(0, 1))
 
 
-class DisparityGraph(nn.Module):
-    """The exported graph around a monoResMatch network (see the module docstring).
+class DisparityAndUncertainty(NamedTuple):
+    """`UncertaintyGraph`'s answer: both (N, H, W) float32 in pixels of the input image."""
 
-    `network(x)` must take (B, 3, net_h, net_w) in [0, 1] and return an object whose `refined[0]` is the
-    (B, 1, net_h, net_w) left disparity in pixels of the network input (`model.network.NetworkOutput`).
-    """
+    disparity: Tensor
+    uncertainty: Tensor
 
-    def __init__(
-        self,
-        network: nn.Module,
-        net_size: tuple[int, int] = DEFAULT_NET_SIZE,
-        flip: bool = True,
-        uncertainty: bool = False,
-    ) -> None:
+
+class _GraphBody(nn.Module):
+    """The pixels -> disparity steps 1-5 shared by both graphs (see the module docstring)."""
+
+    def __init__(self, network: nn.Module, net_size: tuple[int, int], flip: bool) -> None:
         super().__init__()
-        net_h, net_w = net_size
-        if net_h <= 0 or net_w <= 0 or net_h % SIZE_MULTIPLE or net_w % SIZE_MULTIPLE:
-            raise ValueError(f"net size must be positive multiples of {SIZE_MULTIPLE}, got {net_h}x{net_w}")
-        if uncertainty and not flip:
-            raise ValueError("the uncertainty is the disagreement of the flip pass: it needs flip=True")
         self.network = network
-        self.net_size = (net_h, net_w)
+        self.net_size = check_net_size(net_size)
         self.flip = flip
-        self.uncertainty = uncertainty
-        self.blend = FlipBlend(net_w)
+        self.blend = FlipBlend(self.net_size[1])
 
-    def forward(self, image: Tensor) -> Tensor | tuple[Tensor, Tensor]:
-        """disparity (N, H, W), or (disparity, uncertainty) with `uncertainty=True` (module docstring)."""
+    def _disparity(self, image: Tensor) -> tuple[Tensor, Tensor | None]:
+        """(disparity (N, H, W) px of the input, the two flip halves' `refined[0]` (2, N, 1, net_h, net_w) px
+        of the network input, or None without flip)."""
         height, width = input_size(image, 1), input_size(image, 2)
         net_h, net_w = self.net_size
         x = image.permute(0, 3, 1, 2).to(torch.float32) / 255.0
         x = resize_to_network(x, self.net_size)
         if not self.flip:
             disp_px = self.network(x).refined[0]
-            return resize_disparity_to_input(disp_px, height, width, self.net_size)[:, 0]
+            return resize_disparity_to_input(disp_px, height, width, self.net_size)[:, 0], None
         batch = torch.cat([x, torch.flip(x, dims=[3])], dim=0)
         refined = self.network(batch).refined[0].reshape(2, -1, 1, net_h, net_w)
         disp_px = resize_disparity_to_input(self.blend(refined[0], refined[1]), height, width, self.net_size)
-        if not self.uncertainty:
-            return disp_px[:, 0]
+        return disp_px[:, 0], refined
+
+
+class DisparityGraph(_GraphBody):
+    """The exported graph around a monoResMatch network (see the module docstring): image -> disparity.
+
+    `network(x)` must take (B, 3, net_h, net_w) in [0, 1] and return an object whose `refined[0]` is the
+    (B, 1, net_h, net_w) left disparity in pixels of the network input (`model.network.NetworkOutput`).
+    ValueError for a net size that is not positive multiples of `model.sizes.SIZE_MULTIPLE`.
+    """
+
+    #: the graph outputs, in the order forward returns them (`service.contract`)
+    outputs: ClassVar[tuple[str, ...]] = (OUTPUT_NAME,)
+
+    def __init__(
+        self, network: nn.Module, net_size: tuple[int, int] = DEFAULT_NET_SIZE, flip: bool = True
+    ) -> None:
+        super().__init__(network, net_size, flip)
+
+    def forward(self, image: Tensor) -> Tensor:
+        """(N, H, W, 3) uint8 -> disparity (N, H, W) float32 px of the input."""
+        return self._disparity(image)[0]
+
+
+class UncertaintyGraph(_GraphBody):
+    """`DisparityGraph` with flip and the flip pass's disagreement as a second output (module docstring)."""
+
+    outputs: ClassVar[tuple[str, ...]] = (OUTPUT_NAME, UNCERTAINTY_NAME)
+
+    def __init__(self, network: nn.Module, net_size: tuple[int, int] = DEFAULT_NET_SIZE) -> None:
+        super().__init__(network, net_size, flip=True)
+
+    def forward(self, image: Tensor) -> DisparityAndUncertainty:
+        """(N, H, W, 3) uint8 -> `DisparityAndUncertainty` (N, H, W) float32 px of the input."""
+        disp_px, refined = self._disparity(image)
+        assert refined is not None  # flip is always on here
+        height, width = input_size(image, 1), input_size(image, 2)
         disagreement = torch.abs(refined[0] - torch.flip(refined[1], dims=[3]))
         uncertainty_px = resize_disparity_to_input(disagreement, height, width, self.net_size)
-        return disp_px[:, 0], uncertainty_px[:, 0]
+        return DisparityAndUncertainty(disp_px, uncertainty_px[:, 0])

@@ -64,6 +64,14 @@ def read_disparity_png(path: str | os.PathLike[str]) -> np.ndarray:
     return decode_disparity(fixed)
 
 
+def read_rgb(path: str | os.PathLike[str]) -> np.ndarray:
+    """An image file as (H, W, 3) uint8 RGB (Pillow; alpha dropped, grey and palette expanded), as TF decodes
+    it for the reference. OSError if it cannot be read. Why not the service's decoder: model/ may not import
+    service/ (and needs no upload checks)."""
+    with Image.open(path) as img:
+        return np.asarray(img.convert("RGB"))
+
+
 def read_stereo_image(path: str | os.PathLike[str]) -> np.ndarray:
     """Read an image for stereo matching: ``(H, W)`` gray or ``(H, W, 3)`` RGB, uint8 or uint16.
 

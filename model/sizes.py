@@ -10,3 +10,12 @@ from __future__ import annotations
 SIZE_MULTIPLE = 64
 #: (height, width) of the reference's KITTI test-time resize: the default network input.
 DEFAULT_NET_SIZE = (384, 1280)
+
+
+def check_net_size(net_size: tuple[int, int]) -> tuple[int, int]:
+    """`net_size` (height, width) as ints; ValueError (one line, with the values) unless both are positive
+    multiples of SIZE_MULTIPLE."""
+    net_h, net_w = int(net_size[0]), int(net_size[1])
+    if net_h <= 0 or net_w <= 0 or net_h % SIZE_MULTIPLE or net_w % SIZE_MULTIPLE:
+        raise ValueError(f"net size must be positive multiples of {SIZE_MULTIPLE}, got {net_h}x{net_w}")
+    return net_h, net_w

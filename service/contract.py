@@ -13,6 +13,7 @@ before the file is written, so it cannot write a model the service refuses.
 
 from __future__ import annotations
 
+import importlib.metadata
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
@@ -189,3 +190,12 @@ def parse_metadata(props: Mapping[str, str]) -> ModelInfo:
         opset=_parse_positive(props, META_OPSET, int),
         metadata=MappingProxyType(dict(props)),
     )
+
+
+def package_version() -> str:
+    """The installed `monoresmatch` distribution's version (pyproject.toml is its one source); "0+unknown" when
+    the code runs from a source tree that was never installed."""
+    try:
+        return importlib.metadata.version("monoresmatch")
+    except importlib.metadata.PackageNotFoundError:
+        return "0+unknown"

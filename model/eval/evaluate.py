@@ -34,6 +34,7 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
+from model import disp_io
 from model.atomic import write_bytes_atomic
 from model.cli_common import CliError, OneLineArgumentParser, fail, setup_logging
 from model.eval import kitti
@@ -47,7 +48,7 @@ from model.eval.metrics import (
     mean_over_images,
 )
 from model.nearest import resize_nearest
-from model.sizes import DEFAULT_NET_SIZE, SIZE_MULTIPLE
+from model.sizes import DEFAULT_NET_SIZE, check_net_size
 
 PROG = "mrm-evaluate"
 DATASETS = ("eigen", "kitti2015", "kitti-object")
@@ -201,7 +202,7 @@ class Kitti2015Frame:
                     f"{self.gt_disp}: no calibration and width {width} is not in the width_to_focal table "
                     f"({sorted(kitti.WIDTH_TO_FOCAL_PX)}); pass --calib"
                 )
-            focal_px, baseline_m = kitti.WIDTH_TO_FOCAL_PX[width], kitti.KITTI_NOMINAL_BASELINE_M
+            focal_px, baseline_m = kitti.WIDTH_TO_FOCAL_PX[width], kitti.KITTI_BASELINE_M
         mask = disp_px > 0  # monodepth's KITTI path: every GT pixel, no depth range, no crop
         depth_m = np.zeros_like(disp_px)
         depth_m[mask] = focal_px * baseline_m / disp_px[mask]
@@ -296,9 +297,12 @@ def object_frames(data_root: Path, list_path: Path | None) -> list[ObjectFrame]:
 
 Predictor = Callable[[Frame, tuple[int, int]], np.ndarray]
 """(frame, (H, W) of its GT) -> disparity (H, W) in pixels of the original image."""
+OnnxPredictorFactory = Callable[[Path, str], Predictor]
+"""(model path, --device) -> the predictor of an exported graph; `export.evaluate_onnx` gives it (model/ may not
+import the service's session factory)."""
 
 
-def _as_disparity(disp: np.ndarray, shape: tuple[int, int], source: str) -> np.ndarray:
+def as_disparity(disp: np.ndarray, shape: tuple[int, int], source: str) -> np.ndarray:
     """Validate a predicted disparity map: (H, W) after dropping singleton axes, finite; float64 copy."""
     disp = np.squeeze(np.asarray(disp))
     if disp.shape != shape:
@@ -329,14 +333,13 @@ class DirectoryPredictor:
             disp = np.load(path, allow_pickle=False)
         except (OSError, ValueError) as exc:
             raise CliError(f"cannot read {path}: {exc}") from exc
-        return _as_disparity(disp, shape, str(path))
+        return as_disparity(disp, shape, str(path))
 
 
 def read_rgb(path: Path) -> np.ndarray:
-    """An image as (H, W, 3) uint8 RGB (the reference decodes with TF, which gives RGB)."""
+    """An image as (H, W, 3) uint8 RGB (`model.disp_io.read_rgb`); CliError (one line) if it cannot be read."""
     try:
-        with Image.open(path) as im:
-            return np.asarray(im.convert("RGB"))
+        return disp_io.read_rgb(path)
     except OSError as exc:
         raise CliError(f"cannot read image {path}: {exc}") from exc
 
@@ -352,9 +355,10 @@ def disparity_to_original(disp_net_px: np.ndarray, shape: tuple[int, int]) -> np
 
 
 def _check_net_size(size_hw: tuple[int, int]) -> tuple[int, int]:
-    if any(s <= 0 or s % SIZE_MULTIPLE for s in size_hw):
-        raise CliError(f"network input size must be positive multiples of {SIZE_MULTIPLE}, got {size_hw}")
-    return size_hw
+    try:
+        return check_net_size(size_hw)
+    except ValueError as exc:
+        raise CliError(f"network input {exc}") from None
 
 
 def _checkpoint_frame_size(path: Path) -> tuple[int, int] | None:
@@ -406,52 +410,7 @@ class TorchPredictor:
             if self.flip_blend is not None:
                 disp = self.flip_blend(disp[0:1], disp[1:2])  # (1, 1, h, w)
         disp_net = disp[0, 0].cpu().numpy()  # (h, w)
-        return _as_disparity(disparity_to_original(disp_net, shape), shape, str(frame.image))
-
-
-class OnnxPredictor:
-    """Runs an exported `.onnx` graph: input `image` uint8 (N, H, W, 3) RGB, output `disparity` float32
-    (N, H, W) in pixels of the input image, post-processing inside the graph. A graph with a static input size
-    other than the image's is fed a nearest-resized image and its output is resized back (spec §7)."""
-
-    def __init__(self, path: Path, device: str) -> None:
-        try:
-            import onnxruntime as ort
-        except ImportError as exc:
-            raise CliError(
-                f"--model .onnx needs onnxruntime ({exc}); pip install 'monoresmatch[export]'"
-            ) from exc
-        if not path.is_file():
-            raise CliError(f"model not found: {path}")
-        providers = ["CPUExecutionProvider"]  # "auto" and "cpu"
-        if device.startswith("cuda"):
-            providers.insert(0, "CUDAExecutionProvider")
-        try:
-            self.session = ort.InferenceSession(str(path), providers=providers)
-        except Exception as exc:  # onnxruntime raises its own exception types for bad graphs
-            raise CliError(f"cannot load {path}: {type(exc).__name__}: {exc}") from exc
-        inputs = {i.name: i for i in self.session.get_inputs()}
-        outputs = {o.name for o in self.session.get_outputs()}
-        if "image" not in inputs or "disparity" not in outputs:
-            raise CliError(
-                f"{path}: expected input 'image' and output 'disparity', got inputs {sorted(inputs)} "
-                f"and outputs {sorted(outputs)}"
-            )
-        dims = inputs["image"].shape  # e.g. ['N', 'H', 'W', 3] or [1, 384, 1280, 3]
-        static = len(dims) == 4 and isinstance(dims[1], int) and isinstance(dims[2], int)
-        self.input_size: tuple[int, int] | None = (dims[1], dims[2]) if static else None
-        log.info("onnx model %s, input size %s", path, self.input_size or "dynamic")
-
-    def __call__(self, frame: Frame, shape: tuple[int, int]) -> np.ndarray:
-        rgb = read_rgb(frame.image)
-        size = self.input_size or rgb.shape[:2]
-        if size != rgb.shape[:2]:
-            rgb = resize_nearest(rgb, size)
-        (disp,) = self.session.run(["disparity"], {"image": np.ascontiguousarray(rgb)[None]})
-        disp_px = np.asarray(disp, dtype=np.float32)[0]  # (h, w), px of the graph's input
-        if disp_px.shape != shape:
-            disp_px = disparity_to_original(disp_px, shape)
-        return _as_disparity(disp_px, shape, str(frame.image))
+        return as_disparity(disparity_to_original(disp_net, shape), shape, str(frame.image))
 
 
 # ------------------------------------------------------------------------------------------------ scoring
@@ -585,17 +544,22 @@ def _frames(args: argparse.Namespace) -> Sequence[Frame]:
     return object_frames(args.data_root, args.filenames)
 
 
-def _predictor(args: argparse.Namespace, frames: Sequence[Frame]) -> Predictor:
+def _predictor(
+    args: argparse.Namespace, frames: Sequence[Frame], onnx_predictor: OnnxPredictorFactory | None
+) -> Predictor:
     if args.predictions is not None:
         return DirectoryPredictor(args.predictions, frames)
     if args.model.suffix == ".onnx":
-        return OnnxPredictor(args.model, args.device)
+        if onnx_predictor is None:
+            raise CliError("an .onnx model is evaluated by the installed mrm-evaluate (export.evaluate_onnx)")
+        return onnx_predictor(args.model, args.device)
     net_size = (args.height, args.width) if args.height is not None else None
     return TorchPredictor(args.model, args.device, args.post_process, net_size)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of `mrm-evaluate`; returns the exit status (bad arguments exit 2 from the parser)."""
+def main(argv: list[str] | None = None, onnx_predictor: OnnxPredictorFactory | None = None) -> int:
+    """`mrm-evaluate` (installed as `export.evaluate_onnx.main`, which gives `onnx_predictor`); returns the exit
+    status (bad arguments exit 2 from the parser)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     _check_args(parser, args)
@@ -605,7 +569,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         frames = _frames(args)
-        predictor = _predictor(args, frames)
+        predictor = _predictor(args, frames, onnx_predictor)
         metrics = evaluate(frames, predictor, options)
         if args.output is not None:
             write_json_atomic(args.output, metrics)

@@ -26,7 +26,11 @@ import numpy as np
 WIDTH_TO_FOCAL_PX: Mapping[int, float] = MappingProxyType(
     {1242: 721.5377, 1241: 718.856, 1224: 707.0493, 1238: 718.3351}
 )
-KITTI_NOMINAL_BASELINE_M = 0.54
+#: KITTI's stereo baseline (m), the nominal one of its rig.
+KITTI_BASELINE_M = 0.54
+#: KITTI camera 2's focal length / image width at its 1242-column frames: with the baseline, the camera the
+#: export's metadata and mrm-weights assume when a checkpoint names none (torch-free, for every layer above).
+KITTI_FOCAL_RATIO = WIDTH_TO_FOCAL_PX[1242] / 1242.0
 
 
 def read_calib_file(path: str | Path) -> dict[str, np.ndarray]:

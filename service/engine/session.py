@@ -277,6 +277,41 @@ def _open(
     return depth_session
 
 
+def open_exact(path: Path, provider: str, config: SessionConfig | None = None) -> DepthSession:
+    """`path` on exactly the execution provider `provider` (an EP name: `CPU_EP`, `OPENVINO_EP`, `CUDA_EP`,
+    `TENSORRT_EP`), built as `load_session` builds the served session, without its fallback and warm-up.
+
+    Only `config`'s threads (0 = `available_cores`), precision, streams, OpenVINO options, session config entries
+    and cache folder are used (its `provider` is not). Why: benchmarks, the export's verification and the ONNX
+    evaluation must run the session the service runs, on the provider they name. Raises ModelLoadError (one
+    line) for a missing file or a broken contract, RuntimeError when `provider` did not start, onnxruntime's
+    own exceptions when it cannot load the graph.
+    """
+    if not path.is_file():
+        raise ModelLoadError(f"model file not found: {path}", f"model file not found: {path.name}")
+    config = SessionConfig() if config is None else config
+    threads = config.threads or available_cores()
+    precision = resolve_precision(config.precision)
+    session = _create(path, provider, threads, precision, config)
+    return DepthSession(session, check_model(session), path, threads, precision)
+
+
+def inspect_model(path: Path) -> ModelInfo:
+    """The contract check and metadata (`check_model`) of the model at `path`, read on the CPU EP with graph
+    optimisations off (nothing is compiled: cheap at any net size). An int8 model (OpenVINO only) cannot be
+    read here: use `open_exact(path, OPENVINO_EP)`. Raises ModelLoadError (one line)."""
+    if not path.is_file():
+        raise ModelLoadError(f"model file not found: {path}", f"model file not found: {path.name}")
+    options = ort.SessionOptions()
+    options.log_severity_level = 3
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    try:
+        session = ort.InferenceSession(str(path), options, providers=[CPU_EP])
+    except Exception as exc:  # onnxruntime raises its own exception types (Fail, InvalidProtobuf, ...)
+        raise ModelLoadError(f"onnxruntime could not read {path}: {one_line(exc)}") from exc
+    return check_model(session)
+
+
 def one_line(exc: BaseException) -> str:
     """An exception's message on one line (onnxruntime's span several), for a single log line."""
     return " ".join(str(exc).split()) or type(exc).__name__

@@ -14,6 +14,7 @@ from contextlib import asynccontextmanager, suppress
 
 from fastapi import FastAPI
 
+from service.contract import package_version
 from service.engine.limiter import InferenceLimiter
 from service.engine.session import DepthSession, SessionConfig, load_session
 from service.errors import ModelLoadError
@@ -90,7 +91,7 @@ def create_app(
     app = FastAPI(
         title="monoResMatch depth service",
         summary="Monocular depth (Tosi et al., CVPR 2019) from one image, on CPU with onnxruntime",
-        version="0.1.0",
+        version=package_version(),
         lifespan=lifespan,
         docs_url=None,
         redoc_url=None,

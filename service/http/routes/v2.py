@@ -22,6 +22,7 @@ from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.contract import package_version
 from service.engine.session import DepthSession, ModelInfo
 from service.errors import (
     BodyTimeoutError,
@@ -39,7 +40,7 @@ from service.maps.quantity import default_focal_px, to_quantity
 from service.protocols import v2
 
 PREFIX = "/v2"
-SERVER_VERSION = "0.1.0"
+SERVER_VERSION = package_version()
 _STATUS: dict[type[ServiceError], int] = {
     v2.UnknownModelError: 404,
     BodyTooLargeError: 413,
