@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.latency import DEFAULT_IMAGE
+from benchmarks.harness import DEFAULT_FRAME
 from model.cli_common import CliError, OneLineArgumentParser
 
 PROG = "benchmarks.codec"
@@ -77,7 +77,9 @@ def format_table(figures: Mapping[str, tuple[float, int]], runs: int) -> str:
 def build_parser() -> OneLineArgumentParser:
     parser = OneLineArgumentParser(prog=PROG, description="Decode and 16-bit PNG encode costs per request.")
     parser.add_argument("--model", type=Path, required=True, help="an export whose disparity is encoded")
-    parser.add_argument("--image", type=Path, default=DEFAULT_IMAGE, help="the upload (default: KITTI PNG)")
+    parser.add_argument(
+        "--image", type=Path, default=DEFAULT_FRAME, help="the upload (default: the packaged KITTI PNG)"
+    )
     parser.add_argument("--runs", type=int, default=30, help="timed runs per step (30)")
     return parser
 

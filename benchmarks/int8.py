@@ -12,8 +12,8 @@ session runs once in turn, so a load spike on a shared machine hits all of them 
 rank) per session and the ratio of each median to bf16's. `mrm-bench` times configurations one after the other,
 which on a machine shared with other jobs moves their ratio by ±20 %; this script is for the comparison.
 
-Error per frame (`--images`, default: the KITTI 2015 frame, the Middlebury Cones and the SceneFlow frame of
-tests/data; none is a calibration frame of the int8 model): mean |d - d_fp32| / mean |d_fp32| and max |d - d_fp32|
+Error per frame (`--images`, default: the packaged KITTI 2015 frame, `benchmarks.harness.DEFAULT_FRAME`, held
+out from the int8 calibration frames; give more frames with `--images`): mean |d - d_fp32| / mean |d_fp32| and max |d - d_fp32|
 in px, as `mrm-bench`'s.
 """
 
@@ -31,16 +31,13 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from benchmarks.latency import DATA_DIR, DEFAULT_IMAGE, percentile, read_image, relative_error
+from benchmarks.harness import DEFAULT_FRAME, percentile, read_frame, relative_error
 from model.atomic import write_bytes_atomic
 from model.cli_common import CliError, OneLineArgumentParser
+from service.engine.session import SessionConfig, load_session
 
 PROG = "benchmarks.int8"
-DEFAULT_IMAGES = (
-    DEFAULT_IMAGE,
-    DATA_DIR / "middlebury2003_cones_Q" / "left.png",
-    DATA_DIR / "sceneflow_flyingthings3d_sample" / "RGB_cleanpass" / "left" / "A-0032-0006.png",
-)
+DEFAULT_IMAGES = (DEFAULT_FRAME,)
 #: session name -> (model role, provider setting, precision setting)
 SESSIONS: Mapping[str, tuple[str, str, str]] = {
     "bf16": ("fp32", "openvino", "bf16"),
@@ -57,6 +54,8 @@ class Row:
     session: str
     provider: str
     precision: str
+    threads: int
+    streams: int
     samples_s: tuple[float, ...]
     median_s: float
     p95_s: float
@@ -67,8 +66,6 @@ class Row:
 
 def open_sessions(models: Mapping[str, Path], threads: int) -> dict[str, Any]:
     """The `SESSIONS` and the fp32 CPU reference (key "fp32-cpu"), as the service opens them."""
-    from service.engine.session import SessionConfig, load_session
-
     opened: dict[str, Any] = {
         "fp32-cpu": load_session(models["fp32"], SessionConfig(provider="cpu", threads=threads))
     }
@@ -114,14 +111,16 @@ def run(
     """Open the sessions, time them interleaved on `image_path`, measure their errors on `frames`."""
     sessions = open_sessions(models, threads)
     timed = {name: sessions[name] for name in SESSIONS}
-    samples = interleaved(timed, read_image(image_path), warmup, runs)
-    errs = errors(sessions, {path.name: read_image(path) for path in frames})
+    samples = interleaved(timed, read_frame(image_path), warmup, runs)
+    errs = errors(sessions, {path.name: read_frame(path) for path in frames})
     baseline = statistics.median(samples[BASELINE])
     return [
         Row(
             session=name,
             provider=session.provider,
             precision=session.precision,
+            threads=session.threads,
+            streams=SessionConfig().streams,
             samples_s=tuple(samples[name]),
             median_s=statistics.median(samples[name]),
             p95_s=percentile(samples[name], 95.0),
@@ -137,11 +136,13 @@ def format_table(rows: Sequence[Row], image: Path, runs: int) -> str:
     """The timing table, then the per-frame errors."""
     lines = [
         f"image {image.name}, {runs} interleaved rounds; ratio = median / median of {BASELINE}",
-        f"{'session':10s} {'provider':26s} {'precision':10s} {'p50 s':>7s} {'p95 s':>7s} {'ratio':>6s}",
+        f"{'session':10s} {'provider':26s} {'precision':10s} {'thr':>4s} {'str':>4s} {'p50 s':>7s} {'p95 s':>7s} "
+        f"{'ratio':>6s}",
     ]
     for row in rows:
         lines.append(
-            f"{row.session:10s} {row.provider:26s} {row.precision:10s} {row.median_s:7.3f} {row.p95_s:7.3f} "
+            f"{row.session:10s} {row.provider:26s} {row.precision:10s} {row.threads:4d} {row.streams:4d} "
+            f"{row.median_s:7.3f} {row.p95_s:7.3f} "
             f"{row.ratio_to_baseline:6.2f}"
         )
     lines.append("error vs fp32 (CPU EP): mean relative / max |diff| px")
@@ -158,10 +159,17 @@ def build_parser() -> OneLineArgumentParser:
         "--model-int8", type=Path, required=True, help="int8 export (mrm-export --quantize int8)"
     )
     parser.add_argument(
-        "--image", type=Path, default=DEFAULT_IMAGE, help="frame to time (default: KITTI 1242x375)"
+        "--image",
+        type=Path,
+        default=DEFAULT_FRAME,
+        help="frame to time (default: the packaged KITTI 1242x375)",
     )
     parser.add_argument(
-        "--images", type=Path, nargs="+", default=list(DEFAULT_IMAGES), help="frames for the errors"
+        "--images",
+        type=Path,
+        nargs="+",
+        default=list(DEFAULT_IMAGES),
+        help="frames for the errors (default: the packaged KITTI frame)",
     )
     parser.add_argument("--threads", type=int, default=0, help="threads per session (0 = the cores)")
     parser.add_argument("--runs", type=int, default=15, help="interleaved rounds (15)")

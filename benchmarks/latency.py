@@ -1,7 +1,7 @@
 """`mrm-bench`: latency of an exported monoResMatch graph on this CPU, measured against its bf16 FLOP floor.
 
 The same ONNX graph (input `image` uint8 (N, H, W, 3), output `disparity` float32 (N, H, W)) is run on one real
-frame (KITTI 2015 000046_10, 1242x375, unless `--image`) through every configuration asked for:
+frame (KITTI 2015 000046_10, 1242x375, shipped as package data in `export/verify_data`, unless `--image`) through every configuration asked for:
 
 - `cpu-fp32`: onnxruntime's CPU execution provider (the reference of every error figure);
 - `openvino-fp32` / `openvino-bf16`: the OpenVINO execution provider on its CPU device with the OpenVINO
@@ -28,8 +28,12 @@ matrices, median of several runs, for each thread count). Every figure is also g
 The error of a configuration is mean |d - d_ref| / mean |d_ref| against `cpu-fp32` of the same flip variant at
 the largest thread count ("mean relative"), with the largest |d - d_ref| in px beside it.
 
-This is a shared machine: the 1-minute load average and the share of the cores the process got while timing
-(its CPU time / (wall time x threads)) are reported with each figure, so contended figures can be told apart.
+Every engine configuration runs the served session (`service.engine.session.open_exact` through
+`benchmarks.harness.open_engine`: the service's session options and per-run arena shrink) and its `predict`;
+each row names what it timed: provider and precision (the configuration's name), threads and streams.
+
+The 1-minute load average and the share of the cores the process got while timing (its CPU time / (wall time x
+threads)) are reported with each figure, so that figures taken on a contended machine can be told apart.
 """
 
 from __future__ import annotations
@@ -37,41 +41,43 @@ from __future__ import annotations
 import argparse
 import io
 import json
-import math
-import os
-import platform
-import shutil
-import signal
-import socket
 import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from benchmarks.harness import (
+    DEFAULT_FRAME,
+    EngineConfig,
+    Timing,
+    console_script,
+    decode_frame,
+    describe_machine,
+    free_port,
+    machine_info,
+    media_type,
+    open_engine,
+    read_frame,
+    relative_error,
+    serving,
+    short_reason,
+    time_interleaved,
+    time_runs,
+)
 from model.atomic import write_bytes_atomic
 from model.cli_common import CliError, OneLineArgumentParser
-from service.contract import (
-    CPU_EP,
-    CUDA_EP,
-    INPUT_NAME,
-    OPENVINO_EP,
-    OUTPUT_NAME,
-    TENSORRT_EP,
-    ContractError,
-    parse_metadata,
-)
+from service.contract import CPU_EP, CUDA_EP, OPENVINO_EP, TENSORRT_EP
 from service.engine.openvino import available_providers
+from service.engine.session import available_cores
+from service.errors import ModelLoadError
 
 PROG = "mrm-bench"
-DATA_DIR = Path(__file__).resolve().parents[1] / "tests" / "data"
-DEFAULT_IMAGE = DATA_DIR / "kitti2015_stereo_sample" / "training" / "image_2" / "000046_10.png"
 
 #: name -> (execution provider, OpenVINO inference precision hint or None, needs the int8 model)
 ENGINE_CONFIGS: dict[str, tuple[str, str | None, bool]] = {
@@ -83,31 +89,11 @@ ENGINE_CONFIGS: dict[str, tuple[str, str | None, bool]] = {
     "cuda": (CUDA_EP, None, False),
     "tensorrt": (TENSORRT_EP, None, False),
 }
-#: The providers that run nodes a configuration's provider cannot, in order (the CPU EP always last).
-FALLBACK_PROVIDERS: Mapping[str, tuple[str, ...]] = {TENSORRT_EP: (CUDA_EP,)}
 HTTP_CONFIG = "http"
 #: name -> serves the int8 model
 HTTP_CONFIGS: Mapping[str, bool] = {HTTP_CONFIG: False, "http-int8": True}
 ALL_CONFIGS = (*ENGINE_CONFIGS, *HTTP_CONFIGS)
 INT8_CONFIGS = (*(n for n, c in ENGINE_CONFIGS.items() if c[2]), *(n for n, i in HTTP_CONFIGS.items() if i))
-
-
-@dataclass(frozen=True)
-class Timing:
-    """Wall-clock seconds of the timed runs, and what else was measured while they ran."""
-
-    samples_s: tuple[float, ...]
-    first_s: float  # the first (untimed warm-up) run; includes OpenVINO's compilation for the input shape
-    cpu_share: float  # process CPU time / (wall time x threads) over the timed runs; ~1 when uncontended
-    load_avg_1m: float  # os.getloadavg()[0] after the runs
-
-    @property
-    def median_s(self) -> float:
-        return float(np.median(self.samples_s))
-
-    @property
-    def p95_s(self) -> float:
-        return percentile(self.samples_s, 95.0)
 
 
 @dataclass(frozen=True)
@@ -120,6 +106,8 @@ class Result:
     threads: int
     flip: bool
     model: str
+    #: OpenVINO inference streams of the session (1: latency; the service's default)
+    streams: int = 1
     load_s: float | None = None
     timing: Timing | None = None
     floor_s: float | None = None
@@ -196,44 +184,6 @@ class Report:
         }
 
 
-def percentile(samples: Sequence[float], q: float) -> float:
-    """Nearest-rank percentile (q in (0, 100]) of a non-empty sample: an observed value, never interpolated."""
-    if not samples:
-        raise ValueError("percentile of an empty sample")
-    ordered = sorted(samples)
-    rank = max(1, math.ceil(q / 100.0 * len(ordered)))
-    return float(ordered[rank - 1])
-
-
-def relative_error(disp_px: np.ndarray, ref_px: np.ndarray) -> tuple[float, float]:
-    """(mean |d - ref| / mean |ref|, max |d - ref| in px); shapes must match."""
-    if disp_px.shape != ref_px.shape:
-        raise ValueError(f"disparity shape {disp_px.shape} != reference shape {ref_px.shape}")
-    diff = np.abs(disp_px.astype(np.float64) - ref_px.astype(np.float64))
-    scale = float(np.abs(ref_px.astype(np.float64)).mean())
-    mean_diff = float(diff.mean())
-    rel = mean_diff / scale if scale > 0 else (0.0 if mean_diff == 0 else math.inf)
-    return rel, float(diff.max())
-
-
-def time_runs(run: Callable[[], Any], warmup: int, runs: int, threads: int) -> tuple[Timing, Any]:
-    """`warmup` untimed calls (at least one), then `runs` timed calls; returns the timing and the last output."""
-    start = time.perf_counter()
-    out = run()
-    first_s = time.perf_counter() - start
-    for _ in range(warmup - 1):
-        out = run()
-    samples = []
-    cpu0, wall0 = time.process_time(), time.perf_counter()
-    for _ in range(runs):
-        start = time.perf_counter()
-        out = run()
-        samples.append(time.perf_counter() - start)
-    cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
-    share = cpu / (wall * threads) if wall > 0 else 0.0
-    return Timing(tuple(samples), first_s, share, os.getloadavg()[0]), out
-
-
 # ----------------------------------------------------------------------------------------------- the floor
 
 
@@ -288,52 +238,25 @@ def measure_floor(net_size: tuple[int, int], threads: Sequence[int], gemm_size: 
 # ------------------------------------------------------------------------------------------- the sessions
 
 
-def provider_options(provider: str, precision_hint: str | None, threads: int) -> dict[str, str]:
-    """The OpenVINO EP options of a configuration (empty for the CPU EP): exactly the service's
-    (`service.engine.openvino.provider_options`: one stream, batch fixed to 1, threads and the precision hint
-    through `load_config`)."""
-    if provider != OPENVINO_EP:
-        return {}
-    from service.engine.openvino import provider_options as service_options
-
-    return service_options(threads, precision_hint or "f32")
-
-
 def make_session(model: Path, provider: str, precision_hint: str | None, threads: int) -> Any:
-    """An onnxruntime session running the graph on `provider` (the CPU EP takes what it cannot)."""
-    import onnxruntime as ort
+    """The raw onnxruntime session of configuration (`provider`, OpenVINO hint `precision_hint`, `threads`),
+    built by the service's factory (`benchmarks.harness.open_engine`)."""
+    return open_engine(model, engine_config(provider, precision_hint, threads)).ort_session
 
-    from service.engine.openvino import add_openvino
 
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads
-    options.inter_op_num_threads = 1
-    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    options.log_severity_level = 3
-    if provider == OPENVINO_EP:
-        add_openvino(options, provider_options(provider, precision_hint, threads))
-        session = ort.InferenceSession(str(model), options)
-    else:
-        providers = (
-            [CPU_EP] if provider == CPU_EP else [provider, *FALLBACK_PROVIDERS.get(provider, ()), CPU_EP]
-        )
-        session = ort.InferenceSession(str(model), options, providers=providers)
-    if session.get_providers()[0] != provider:
-        raise RuntimeError(f"{provider} did not start (onnxruntime runs {session.get_providers()})")
-    return session
+def engine_config(provider: str, precision_hint: str | None, threads: int) -> EngineConfig:
+    """The `EngineConfig` of a configuration: the hint where OpenVINO runs, "f32" elsewhere; one stream."""
+    return EngineConfig(provider, "bf16" if precision_hint == "bf16" else "f32", threads)
 
 
 def model_net_size(model: Path) -> tuple[tuple[int, int], bool]:
-    """((net_h, net_w), flip) from the model's `mrm.*` metadata (`service.contract.parse_metadata`)."""
-    import onnxruntime as ort
+    """((net_h, net_w), flip) from the model's `mrm.*` metadata (`service.engine.session.inspect_model`)."""
+    from service.engine.session import inspect_model
 
-    options = ort.SessionOptions()
-    options.log_severity_level = 3
-    meta = ort.InferenceSession(str(model), options, providers=[CPU_EP]).get_modelmeta().custom_metadata_map
     try:
-        info = parse_metadata(meta)
-    except ContractError as exc:
-        raise CliError(f"{model}: {exc}") from None
+        info = inspect_model(model)
+    except ModelLoadError as exc:
+        raise CliError(str(exc)) from None
     return (info.net_height, info.net_width), info.flip
 
 
@@ -350,19 +273,15 @@ def run_engine(
 ) -> tuple[Result, np.ndarray | None]:
     """Time configuration `name` on `model`; returns the result and the disparity it produced."""
     provider, hint, _ = ENGINE_CONFIGS[name]
-    base = Result(name, provider, config_precision(name), threads, flip, str(model))
+    config = engine_config(provider, hint, threads)
+    base = Result(name, provider, config_precision(name), threads, flip, str(model), streams=config.streams)
     try:
         start = time.perf_counter()
-        session = make_session(model, provider, hint, threads)
+        session = open_engine(model, config)
         load_s = time.perf_counter() - start
-        feed = {INPUT_NAME: image[None]}
-        timing, (disp,) = time_runs(lambda: session.run([OUTPUT_NAME], feed), warmup, runs, threads)
-        disp = np.asarray(disp)
-        if disp.shape != (1, *image.shape[:2]):
-            raise RuntimeError(f"{OUTPUT_NAME} has shape {disp.shape}, expected {(1, *image.shape[:2])}")
+        timing, disp_px = time_runs(lambda: session.predict(image), warmup, runs, threads)
     except Exception as exc:  # onnxruntime raises its own exception types (Fail, RuntimeException, ...)
-        return replace(base, error=one_line(exc), status="failed"), None
-    disp_px = disp[0]
+        return replace(base, error=short_reason(exc), status="failed"), None
     rel, max_abs = relative_error(disp_px, reference if reference is not None else disp_px)
     result = replace(
         base,
@@ -380,122 +299,7 @@ def config_precision(name: str) -> str:
     return name.split("-", 1)[1] if "-" in name else "fp32"
 
 
-def one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split()) or type(exc).__name__
-    return text if len(text) <= 300 else text[:297] + "..."
-
-
 # ---------------------------------------------------------------------------------------------- HTTP path
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
-def console_script(name: str) -> str | None:
-    """The path of console script `name`: beside this interpreter (a venv's bin) first, then on PATH."""
-    beside = Path(sys.executable).with_name(name)
-    if beside.is_file() and os.access(beside, os.X_OK):
-        return str(beside)
-    return shutil.which(name)
-
-
-def jpeg_bytes(image: np.ndarray, quality: int = 95) -> bytes:
-    from PIL import Image
-
-    buffer = io.BytesIO()
-    Image.fromarray(image).save(buffer, format="JPEG", quality=quality)
-    return buffer.getvalue()
-
-
-def decode_rgb(data: bytes) -> np.ndarray:
-    """Pillow's decode of an encoded image as (H, W, 3) uint8 RGB (as the service decodes an upload)."""
-    from PIL import Image
-
-    with Image.open(io.BytesIO(data)) as img:
-        return np.ascontiguousarray(np.asarray(img.convert("RGB"), dtype=np.uint8))
-
-
-@contextmanager
-def serving(model: Path, port: int, env: Mapping[str, str], ready_timeout_s: float) -> Iterator[float]:
-    """Run `mrm-serve --model model` on 127.0.0.1:`port`; yields the cold start (process start to `/readyz` 200,
-    s); SIGTERM and wait on exit. Its log goes to this process's stderr."""
-    import httpx
-
-    exe = console_script("mrm-serve")
-    if exe is None:
-        raise RuntimeError("mrm-serve is not installed (pip install -e '.[serve]')")
-    start = time.perf_counter()
-    proc = subprocess.Popen(
-        [exe, "--model", str(model), "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"],
-        env={**os.environ, **env},
-        stdout=subprocess.DEVNULL,
-    )
-    try:
-        url = f"http://127.0.0.1:{port}/readyz"
-        while True:
-            if proc.poll() is not None:
-                raise RuntimeError(f"mrm-serve exited with status {proc.returncode} before it was ready")
-            try:
-                if httpx.get(url, timeout=2.0).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if time.perf_counter() - start > ready_timeout_s:
-                raise RuntimeError(f"mrm-serve not ready after {ready_timeout_s:.0f} s")
-            time.sleep(0.1)
-        yield time.perf_counter() - start
-    finally:
-        stop_server(proc)
-
-
-def stop_server(process: subprocess.Popen[bytes]) -> None:
-    """SIGTERM (the server drains its requests), then SIGKILL if it is still running after 60 s."""
-    if process.poll() is None:
-        process.send_signal(signal.SIGTERM)
-        try:
-            process.wait(timeout=60)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
-
-
-def time_interleaved(
-    served: Callable[[], Any], local: Callable[[], Any], warmup: int, runs: int, threads: int
-) -> tuple[Timing, Timing, Any]:
-    """`time_runs` of `served` and of `local`, one call of each in turn (a load spike hits both alike);
-    returns both timings (the first warm-up's time only in `served`'s) and the last output of `served`."""
-    start = time.perf_counter()
-    out = served()
-    first_s = time.perf_counter() - start
-    local()
-    for _ in range(warmup - 1):
-        out = served()
-        local()
-    served_s: list[float] = []
-    local_s: list[float] = []
-    cpu0, wall0 = time.process_time(), time.perf_counter()
-    for _ in range(runs):
-        start = time.perf_counter()
-        out = served()
-        middle = time.perf_counter()
-        local()
-        served_s.append(middle - start)
-        local_s.append(time.perf_counter() - middle)
-    cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
-    load = os.getloadavg()[0]
-    share = cpu / (wall * threads) if wall > 0 else 0.0
-    return Timing(tuple(served_s), first_s, share, load), Timing(tuple(local_s), 0.0, share, load), out
-
-
-def media_type(data: bytes) -> str:
-    """`image/<format>` of encoded image bytes (Pillow's identification), for the multipart part."""
-    from PIL import Image
-
-    with Image.open(io.BytesIO(data)) as img:
-        return f"image/{(img.format or 'octet-stream').lower()}"
 
 
 def run_http(
@@ -526,7 +330,7 @@ def run_http(
             info = client.get(f"http://127.0.0.1:{port}/v1/model").json()
             url = f"http://127.0.0.1:{port}/v1/depth"
             local = load_session(model, SessionConfig(threads=int(info.get("threads") or threads)))
-            image = decode_rgb(upload)
+            image = decode_frame(upload)
             inference_ms: list[float] = []
 
             def post() -> bytes:
@@ -541,7 +345,7 @@ def run_http(
             npy = client.post(url, params={"format": "npy"}, files=files)
             npy.raise_for_status()
     except Exception as exc:  # startup, transport and HTTP errors all end this configuration
-        return replace(base, error=one_line(exc), status="failed")
+        return replace(base, error=short_reason(exc), status="failed")
     disp_px = np.load(io.BytesIO(npy.content))
     if reference is not None and disp_px.shape != reference.shape:
         return replace(
@@ -600,13 +404,6 @@ def export_random(
     return models
 
 
-def read_image(path: Path) -> np.ndarray:
-    """(H, W, 3) uint8 RGB."""
-    if not path.is_file():
-        raise CliError(f"image not found: {path}")
-    return decode_rgb(path.read_bytes())
-
-
 # --------------------------------------------------------------------------------------------- the bench
 
 
@@ -623,11 +420,16 @@ class Plan:
     ready_timeout_s: float
 
 
+def read_image(path: Path) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of the frame at `path` (`benchmarks.harness.read_frame`)."""
+    if not path.is_file():
+        raise CliError(f"image not found: {path}")
+    return read_frame(path)
+
+
 def reference_disparity(model: Path, image: np.ndarray, threads: int) -> np.ndarray:
     """The `cpu-fp32` disparity (H, W) of `image`: what every error figure is measured against."""
-    session = make_session(model, CPU_EP, None, threads)
-    (disp,) = session.run([OUTPUT_NAME], {INPUT_NAME: image[None]})
-    return np.asarray(disp)[0]
+    return open_engine(model, engine_config(CPU_EP, None, threads)).predict(image)
 
 
 def skipped(name: str, threads: int, flip: bool, reason: str) -> Result:
@@ -701,28 +503,6 @@ def _http_job(
     )
 
 
-def machine_info() -> dict[str, Any]:
-    import onnxruntime as ort
-
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as handle:
-            for line in handle:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return {
-        "cpu": cpu,
-        "cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
-        "onnxruntime": ort.__version__,
-        "providers": available_providers(),
-        "python": platform.python_version(),
-        "load_avg_1m_at_end": os.getloadavg()[0],
-    }
-
-
 def _fmt(value: float | None, spec: str) -> str:
     """`value` formatted with `spec` ("8.3f"), or a dash right-aligned to the same width when missing."""
     if value is None:
@@ -736,7 +516,7 @@ def format_table(report: Report) -> str:
     m = report.machine
     lines = [
         f"$ {report.command}",
-        f"machine: {m['cpu']}, {m['cores']} cores; onnxruntime {m['onnxruntime']} ({', '.join(m['providers'])})",
+        describe_machine(m),
         f"image: {report.image} ({report.image_size[0]}x{report.image_size[1]})",
         f"network: {floor.gflop_per_pass:.2f} GFLOP per pass at {floor.net_size[0]}x{floor.net_size[1]} "
         "(torch.utils.flop_counter; x2 with flip)",
@@ -748,7 +528,7 @@ def format_table(report: Report) -> str:
         )
     header = (
         f"{'config':<19}{'thr':>4}{'flip':>5}{'load s':>8}{'first s':>9}{'p50 s':>8}{'p95 s':>8}"
-        f"{'floor s':>9}{'p50/flr':>8}{'rel err':>9}{'max|e| px':>10}{'ovh ms':>8}{'cpu':>5}{'load':>6}  note"
+        f"{'floor s':>9}{'p50/flr':>8}{'rel err':>9}{'max|e| px':>10}{'ovh ms':>8}{'cpu':>5}{'load':>6}{'str':>4}  note"
     )
     lines += ["", header, "-" * len(header)]
     for r in report.results:
@@ -762,7 +542,7 @@ def format_table(report: Report) -> str:
             f"{_fmt(r.floor_s, '9.3f')}{_fmt(r.ratio_to_floor, '8.2f')}{_fmt(r.rel_err, '9.2e')}"
             f"{_fmt(r.max_abs_err_px, '10.2e')}{_fmt(None if r.overhead_s is None else r.overhead_s * 1e3, '8.1f')}"
             f"{_fmt(None if timing is None else timing.cpu_share, '5.2f')}"
-            f"{_fmt(None if timing is None else timing.load_avg_1m, '6.1f')}  {note}"
+            f"{_fmt(None if timing is None else timing.load_avg_1m, '6.1f')}{r.streams:>4}  {note}"
         )
     lines.append(
         "rel err = mean|d - d_ref| / mean|d_ref| vs cpu-fp32 (same flip, most threads); cpu = CPU time / "
@@ -800,7 +580,7 @@ def _config_list(text: str) -> tuple[str, ...]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    cores = available_cores()
     parser = OneLineArgumentParser(
         prog=PROG,
         description="Latency of an exported monoResMatch graph per onnxruntime configuration and over HTTP, "
@@ -834,7 +614,10 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"comma-separated thread counts (default: 1,{cores})",
     )
     parser.add_argument(
-        "--image", type=Path, default=DEFAULT_IMAGE, help="frame to run (default: KITTI 1242x375)"
+        "--image",
+        type=Path,
+        default=DEFAULT_FRAME,
+        help="frame to run (default: the packaged KITTI 1242x375)",
     )
     parser.add_argument("--runs", type=_positive_int, default=5, help="timed runs per configuration (5)")
     parser.add_argument("--warmup", type=_positive_int, default=1, help="untimed runs first (1)")

@@ -7,7 +7,7 @@ one machine. Each replica is a real `mrm-serve` process on 127.0.0.1 with its sh
 The balancer is a small asyncio TCP proxy that hands each new connection to the next replica in turn; clients
 open one connection per request (`Connection: close`), so that is per-request round robin, as nginx's.
 
-Each client is a thread POSTing one image (`--image`, default the KITTI frame of tests/data, as a JPEG) to
+Each client is a thread POSTing one image (`--image`, default the packaged KITTI frame, as a JPEG) to
 `/v1/depth?format=npy` in a loop for `--duration-s`, after an untimed warm-up that reaches every replica.
 Frames/s counts answered frames over the window; p50/p99 are nearest-rank client latencies, queueing included
 (each replica's queue is `--queue-size`, large enough by default that no request is refused; refusals are
@@ -37,13 +37,18 @@ from typing import Any
 import httpx
 from tqdm import tqdm
 
-from benchmarks.latency import console_script, decode_rgb, free_port, jpeg_bytes, percentile, stop_server
+from benchmarks.harness import (
+    DEFAULT_FRAME,
+    console_script,
+    free_port,
+    jpeg_bytes,
+    percentile,
+    read_frame,
+    stop_server,
+)
 from model.cli_common import CliError, OneLineArgumentParser
 
 PROG = "python -m benchmarks.scaling"
-DEFAULT_IMAGE = (
-    Path(__file__).resolve().parents[1] / "tests/data/kitti2015_stereo_sample/training/image_2/000046_10.png"
-)
 _CHUNK = 1 << 16
 
 
@@ -245,7 +250,7 @@ def _warm_up(url: str, body: bytes, count: int) -> None:
 
 
 def _measure(plan: Plan, started: list[Replica], threads: int, bar: tqdm[Any]) -> list[Point]:
-    body = jpeg_bytes(decode_rgb(plan.image.read_bytes()))
+    body = jpeg_bytes(read_frame(plan.image))
     points = []
     with RoundRobinProxy([r.port for r in started]) as proxy:
         url = f"http://127.0.0.1:{proxy.port}/v1/depth?format=npy"
@@ -307,7 +312,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--model", type=Path, required=True, help="exported ONNX model (a small one runs fast)"
     )
     parser.add_argument(
-        "--image", type=Path, default=DEFAULT_IMAGE, help="image to POST (default: a KITTI frame)"
+        "--image", type=Path, default=DEFAULT_FRAME, help="image to POST (default: the packaged KITTI frame)"
     )
     parser.add_argument("--replicas", type=_int_list, default=(1, 2), help="replica counts (1,2)")
     parser.add_argument("--clients", type=_int_list, default=(1, 4, 16), help="concurrent clients (1,4,16)")

@@ -2,12 +2,12 @@
 (`--jobs 1`: one image at a time, one OpenVINO stream) against throughput mode (`--jobs N`: N images in flight on
 N streams), in one process.
 
-Frames: the real frames of tests/data (KITTI 2015, the three KITTI object frames, Middlebury, SceneFlow),
-`--copies` times each, written as PNG files. Each round runs `service.offline.predict.run` (decode, inference, 16-bit
+Frames: the frames the package ships (`benchmarks.harness.packaged_frames`: KITTI 2015 and three KITTI object
+frames), `--copies` times each, written as PNG files. Each round runs `service.offline.predict.run` (decode, inference, 16-bit
 PNG encode and write, as `mrm-predict` does) over all of them once per mode, the modes alternating round by
 round so a load spike hits both alike; images/s per mode is the median over `--rounds` rounds, and the ratio is
 throughput mode over latency mode. Each mode has its own session (streams are fixed when it is compiled),
-warmed up by one untimed pass.
+warmed up by one untimed pass. Each row names its session: provider, precision, threads and streams.
 """
 
 from __future__ import annotations
@@ -20,16 +20,11 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from benchmarks.latency import DATA_DIR
+from benchmarks.harness import EngineConfig, packaged_frames
 from model.cli_common import CliError, OneLineArgumentParser
 
 PROG = "benchmarks.throughput"
-FRAMES = (
-    DATA_DIR / "kitti2015_stereo_sample" / "training" / "image_2" / "000046_10.png",
-    *(DATA_DIR / "kitti_object_lidar_sample" / "training" / "image_2" / f"00000{i}.png" for i in range(3)),
-    DATA_DIR / "middlebury2003_cones_Q" / "left.png",
-    DATA_DIR / "sceneflow_flyingthings3d_sample" / "RGB_cleanpass" / "left" / "A-0032-0006.png",
-)
+FRAMES = tuple(packaged_frames())
 
 
 def copy_frames(folder: Path, copies: int) -> list[Path]:
@@ -45,8 +40,8 @@ def copy_frames(folder: Path, copies: int) -> list[Path]:
 
 def images_per_s(
     model: Path, frames: Sequence[Path], jobs_list: Sequence[int], rounds: int
-) -> dict[int, list[float]]:
-    """{jobs: images/s of each round}, the modes interleaved round by round."""
+) -> tuple[dict[int, list[float]], dict[int, EngineConfig]]:
+    """({jobs: images/s of each round}, {jobs: the session it ran}), the modes interleaved round by round."""
     from service.engine.session import SessionConfig, load_session
     from service.maps.answer import Camera, MapRequest
     from service.maps.codec import OutputFormat
@@ -67,17 +62,25 @@ def images_per_s(
                 if run(session, frames, Path(out), options, jobs):
                     raise CliError(f"mrm-predict failed on some frames with --jobs {jobs}")
                 rates[jobs].append(len(frames) / (time.perf_counter() - start))
-    return rates
+    configs = {
+        jobs: EngineConfig(session.provider, session.precision, session.threads, jobs)  # type: ignore[arg-type]
+        for jobs, session in sessions.items()
+    }
+    return rates, configs
 
 
-def format_table(rates: dict[int, list[float]], frames: int) -> str:
+def format_table(rates: dict[int, list[float]], frames: int, configs: dict[int, EngineConfig]) -> str:
+    """One row per mode: its session (`EngineConfig.describe`), median images/s, ratio, each round's."""
     baseline = statistics.median(rates[1])
     lines = [f"{frames} frames per round, {len(rates[1])} rounds; ratio = images/s over --jobs 1's"]
-    lines.append(f"{'mode':10s} {'images/s':>9s} {'ratio':>6s}  per round")
+    lines.append(f"{'mode':10s} {'session':44s} {'images/s':>9s} {'ratio':>6s}  per round")
     for jobs, values in rates.items():
         median = statistics.median(values)
         per_round = " ".join(f"{v:.2f}" for v in values)
-        lines.append(f"{'--jobs ' + str(jobs):10s} {median:9.2f} {median / baseline:6.2f}  {per_round}")
+        lines.append(
+            f"{'--jobs ' + str(jobs):10s} {configs[jobs].describe():44s} {median:9.2f} {median / baseline:6.2f}  "
+            f"{per_round}"
+        )
     return "\n".join(lines)
 
 
@@ -85,7 +88,9 @@ def build_parser() -> OneLineArgumentParser:
     parser = OneLineArgumentParser(prog=PROG, description="mrm-predict images/s: --jobs 1 vs --jobs N.")
     parser.add_argument("--model", type=Path, required=True, help="the export to run")
     parser.add_argument("--jobs", type=int, default=2, help="throughput mode's --jobs (2)")
-    parser.add_argument("--copies", type=int, default=2, help="copies of each of the 6 frames (2)")
+    parser.add_argument(
+        "--copies", type=int, default=2, help=f"copies of each of the {len(FRAMES)} frames (2)"
+    )
     parser.add_argument("--rounds", type=int, default=5, help="rounds per mode (5)")
     return parser
 
@@ -101,11 +106,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         with tempfile.TemporaryDirectory(prefix="mrm-throughput-in-") as folder:
             frames = copy_frames(Path(folder), args.copies)
-            rates = images_per_s(args.model, frames, (1, args.jobs), args.rounds)
+            rates, configs = images_per_s(args.model, frames, (1, args.jobs), args.rounds)
     except (CliError, ModelLoadError) as exc:
         sys.stderr.write(f"{PROG}: error: {exc}\n")
         return 1
-    sys.stdout.write(format_table(rates, len(frames)) + "\n")
+    sys.stdout.write(format_table(rates, len(frames), configs) + "\n")
     return 0
 
 

@@ -18,8 +18,16 @@ from service.maps.codec import decode_image
 
 #: The KITTI frame shipped in `export/verify_data` (package data, source and licence in its README).
 VERIFY_FRAME = "000046_10.png"
+#: The package folder of the int8 calibration frames (README with source and licence beside them).
+CALIBRATION_DATA = "calibration_data"
 #: No pixel limit beyond Pillow's own decompression-bomb guard: these are local files, not uploads.
 _MAX_PIXELS = 1 << 31
+
+
+def packaged_calibration_images() -> list[Path]:
+    """The int8 calibration frames shipped in `export/calibration_data` (KITTI object 000000-000002)."""
+    folder = importlib.resources.files("export").joinpath(CALIBRATION_DATA)
+    return sorted(Path(str(entry)) for entry in folder.iterdir() if entry.name.endswith(".png"))
 
 
 def packaged_verify_frame() -> Path:
@@ -27,12 +35,24 @@ def packaged_verify_frame() -> Path:
     return Path(str(importlib.resources.files("export").joinpath("verify_data").joinpath(VERIFY_FRAME)))
 
 
+def decode_rgb(data: bytes) -> np.ndarray:
+    """(H, W, 3) uint8 RGB, writable, of encoded image bytes, decoded as the service decodes an upload;
+    ExportError (one line) if they are not a readable image."""
+    try:
+        # a writable copy: torch.from_numpy warns on the read-only array Pillow hands out
+        return np.array(decode_image(data, max_pixels=_MAX_PIXELS, min_side_px=1))
+    except ImageError as exc:
+        raise ExportError(f"cannot decode image: {exc}") from exc
+
+
 def read_rgb(path: Path) -> np.ndarray:
     """(H, W, 3) uint8 RGB of an image file, decoded as the service decodes an upload; ExportError (one line)
     when the file is missing or not a readable image."""
     try:
         data = Path(path).read_bytes()
-        # a writable copy: torch.from_numpy warns on the read-only array Pillow hands out
-        return np.array(decode_image(data, max_pixels=_MAX_PIXELS, min_side_px=1))
-    except (OSError, ImageError) as exc:
+    except OSError as exc:
         raise ExportError(f"cannot read image {path}: {exc}") from exc
+    try:
+        return decode_rgb(data)
+    except ExportError as exc:
+        raise ExportError(f"cannot read image {path}: {exc.__cause__}") from exc.__cause__

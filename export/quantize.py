@@ -11,21 +11,19 @@ Files: OUTPUT (the wrapper) and, beside it, OUTPUT with the suffixes `.xml` and 
 the three together. They are written in a temporary folder next to OUTPUT and renamed into place only after the
 checks pass, the wrapper last, so an OUTPUT that exists is complete.
 
-Why this route: onnxruntime's own QDQ quantizer gave a model slower than bf16 on OpenVINO, and NNCF's ONNX
-backend fails on this graph (it cannot place a quantizer after the warps' index arithmetic); NNCF on the OpenVINO
-model places the FakeQuantize nodes where OpenVINO's CPU plugin fuses them. Whatever NNCF leaves float runs in
-the service's precision hint (bf16 on AMX).
+Why this route: NNCF on the OpenVINO model places the FakeQuantize nodes where OpenVINO's CPU plugin fuses them
+(the alternatives tried are in docs/benchmarks.md). Whatever NNCF leaves float runs in the service's precision
+hint (bf16 on AMX).
 
 Checks: the wrapper passes the service's contract (`check_contract`); the int8 disparity on the evaluation
 images (held out: the packaged verification frame by default, not a calibration frame) against the fp32 graph
 on the CPU EP, per pixel |d_int8 - d_fp32| / max(|d_fp32|, 1 % of the image's max |d_fp32|), must have a mean of
 at most `max_rel_error`, else `ExportError` and nothing is written. Speed is measured by `mrm-bench`
-(`openvino-int8`), not here: timings taken inside the export, after PyTorch and NNCF ran, were not representative.
+(`openvino-int8`), not here (a process that just ran PyTorch and NNCF is no place to time).
 """
 
 from __future__ import annotations
 
-import importlib.resources
 import logging
 import os
 import sys
@@ -38,6 +36,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from export.frames import packaged_calibration_images
 from export.onnx_export import ExportError, check_contract, make_session, packaged_verify_frame, read_rgb
 from service.contract import CPU_EP, INPUT_NAME, META_QUANTIZATION, OPENVINO_EP, OUTPUT_NAME
 
@@ -49,7 +48,6 @@ REL_ERROR_FLOOR = 0.01
 MAX_REL_ERROR = 0.01
 QUANTIZATION_TAG = "int8 NNCF 3.4 (PERFORMANCE preset, fast bias correction) OpenVINO IR in an EPContext node"
 #: The packaged calibration frames (`export/calibration_data`, KITTI object frames; see their README).
-CALIBRATION_DATA = "calibration_data"
 #: The IR files' suffixes beside the wrapper.
 IR_SUFFIXES = (".xml", ".bin")
 
@@ -65,12 +63,6 @@ class QuantizationReport:
     mean_rel_error: float
     p99_rel_error: float
     max_abs_error_px: float
-
-
-def packaged_calibration_images() -> list[Path]:
-    """The calibration frames shipped in the package (paths inside the installed package)."""
-    folder = importlib.resources.files("export").joinpath(CALIBRATION_DATA)
-    return sorted(Path(str(entry)) for entry in folder.iterdir() if entry.name.endswith(".png"))
 
 
 def ir_paths(output: Path) -> tuple[Path, Path]:
@@ -134,9 +126,7 @@ def wrapper_model(fp32_model: Path, xml_name: str) -> Any:
 
 def _run_all(model: Path, images: Sequence[Path], provider: str) -> list[np.ndarray]:
     """The disparity of each image through `model` on `provider` (OpenVINO: the service's precision hint)."""
-    from service.engine.session import resolve_precision
-
-    session = make_session(model, provider, resolve_precision("auto"))
+    session = make_session(model, provider, "auto")
     short = provider.replace("ExecutionProvider", "")
     return [
         session.run([OUTPUT_NAME], {INPUT_NAME: read_rgb(path)[None]})[0]

@@ -7,7 +7,6 @@ disparity = 0.1 * mean over RGB + 1, or + 1.5 with flip, so the two variants dif
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -160,25 +159,6 @@ def test_http_path_runs_a_real_server(models: dict[str, Path]) -> None:
     local_s = result.extra["in_process_samples_s"]
     assert len(local_s) == 2 and result.extra["in_process_provider"] == result.provider
     assert result.overhead_s == pytest.approx(result.timing.median_s - float(np.median(local_s)))
-
-
-def test_percentile_is_nearest_rank() -> None:
-    samples = [float(v) for v in range(1, 21)]
-    assert bench.percentile(samples, 95) == 19.0
-    assert bench.percentile(samples, 50) == 10.0
-    assert bench.percentile([3.0, 1.0, 2.0], 95) == 3.0
-    with pytest.raises(ValueError):
-        bench.percentile([], 50)
-
-
-def test_relative_error_known_answer() -> None:
-    ref = np.array([[1.0, 3.0], [2.0, 2.0]], np.float32)  # mean |ref| = 2
-    disp = ref + np.array([[0.1, -0.3], [0.0, 0.2]], np.float32)  # mean |diff| = 0.15
-    rel, max_abs = bench.relative_error(disp, ref)
-    assert rel == pytest.approx(0.075, rel=1e-6)
-    assert max_abs == pytest.approx(0.3, rel=1e-6)
-    assert bench.relative_error(np.zeros(3), np.zeros(3)) == (0.0, 0.0)
-    assert math.isinf(bench.relative_error(np.ones(3), np.zeros(3))[0])
 
 
 def test_bad_arguments_exit_2_with_one_line(capsys) -> None:

@@ -20,11 +20,16 @@ def model(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_both_modes_run_every_frame_and_the_ratio_is_the_medians(model: Path, tmp_path: Path) -> None:
     frames = bench.copy_frames(tmp_path, 1)
     assert [p.read_bytes() for p in frames] == [p.read_bytes() for p in bench.FRAMES]
-    rates = bench.images_per_s(model, frames, (1, 2), rounds=2)
+    rates, configs = bench.images_per_s(model, frames, (1, 2), rounds=2)
     assert set(rates) == {1, 2} and all(len(v) == 2 and min(v) > 0 for v in rates.values())
-    table = bench.format_table(rates, len(frames))
+    assert [configs[jobs].streams for jobs in (1, 2)] == [1, 2]
+    table = bench.format_table(rates, len(frames), configs)
     ratio = statistics.median(rates[2]) / statistics.median(rates[1])
-    assert f"{ratio:6.2f}" in table.splitlines()[-1] and "6 frames per round, 2 rounds" in table
+    assert (
+        f"{ratio:6.2f}" in table.splitlines()[-1]
+        and f"{len(bench.FRAMES)} frames per round, 2 rounds" in table
+    )
+    assert all(configs[jobs].describe() in table for jobs in (1, 2))
 
 
 def test_jobs_one_is_refused(model: Path, capsys) -> None:

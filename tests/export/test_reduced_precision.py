@@ -26,6 +26,7 @@ import numpy as np
 import pytest
 
 from benchmarks import latency as bench
+from service.contract import INPUT_NAME, OUTPUT_NAME
 from tests.conftest import DATA, KITTI_LEFT, KITTI_RIGHT
 
 pytestmark = pytest.mark.slow
@@ -80,7 +81,7 @@ def errors_on(model: Path, provider: str, hint: str | None, references: list) ->
     session = bench.make_session(model, provider, hint, THREADS)
     errors = []
     for image, ref in references:
-        (disp,) = session.run([bench.OUTPUT_NAME], {bench.INPUT_NAME: image[None]})
+        (disp,) = session.run([OUTPUT_NAME], {INPUT_NAME: image[None]})
         errors.append(bench.relative_error(np.asarray(disp)[0], ref)[0])
     return errors
 

@@ -1,0 +1,72 @@
+"""`benchmarks.harness`: the statistics every benchmark reports, the packaged frames and the machine's line."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from benchmarks import harness
+from tests.conftest import KITTI_LEFT
+
+
+def test_percentile_is_nearest_rank() -> None:
+    samples = [float(v) for v in range(1, 21)]
+    assert harness.percentile(samples, 95) == 19.0
+    assert harness.percentile(samples, 50) == 10.0
+    assert harness.percentile([3.0, 1.0, 2.0], 95) == 3.0
+    with pytest.raises(ValueError):
+        harness.percentile([], 50)
+
+
+def test_relative_error_known_answer() -> None:
+    ref = np.array([[1.0, 3.0], [2.0, 2.0]], np.float32)  # mean |ref| = 2
+    disp = ref + np.array([[0.1, -0.3], [0.0, 0.2]], np.float32)  # mean |diff| = 0.15
+    rel, max_abs = harness.relative_error(disp, ref)
+    assert rel == pytest.approx(0.075, rel=1e-6)
+    assert max_abs == pytest.approx(0.3, rel=1e-6)
+    assert harness.relative_error(np.zeros(3), np.zeros(3)) == (0.0, 0.0)
+    assert math.isinf(harness.relative_error(np.ones(3), np.zeros(3))[0])
+
+
+def test_the_default_frame_is_package_data_and_decodes_as_the_service_does() -> None:
+    from service.maps.codec import decode_image
+
+    assert "tests" not in harness.DEFAULT_FRAME.parts
+    assert harness.DEFAULT_FRAME.read_bytes() == KITTI_LEFT.read_bytes()
+    rgb = harness.read_frame(harness.DEFAULT_FRAME)
+    assert rgb.shape == (375, 1242, 3) and rgb.dtype == np.uint8
+    assert np.array_equal(rgb, decode_image(KITTI_LEFT.read_bytes(), max_pixels=10**8))
+    assert len(harness.packaged_frames()) == 4 and harness.packaged_frames()[0] == harness.DEFAULT_FRAME
+
+
+def test_an_unreadable_frame_is_a_one_line_cli_error(tmp_path: Path) -> None:
+    bad = tmp_path / "not-an-image.png"
+    bad.write_bytes(b"plain text")
+    with pytest.raises(harness.CliError, match="cannot read image") as exc:
+        harness.read_frame(bad)
+    assert "\n" not in str(exc.value)
+
+
+def test_machine_line_names_the_cpu_and_the_isa_flags_it_has(tmp_path: Path) -> None:
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text("processor\t: 0\nmodel name\t: Test CPU 9000\nflags\t\t: fpu avx512f amx_bf16\n")
+    assert harness.cpu_model(cpuinfo) == "Test CPU 9000"
+    machine = harness.machine_info()
+    assert set(machine["isa"]) <= set(harness.ISA_FLAGS)
+    line = harness.describe_machine({**machine, "cpu": "Test CPU 9000", "isa": ["avx512f", "amx_bf16"]})
+    assert line.startswith("machine: Test CPU 9000, ") and "ISA avx512f, amx_bf16;" in line
+
+
+def test_engine_rows_run_the_served_session(tmp_path: Path) -> None:
+    from service.contract import CPU_EP
+    from tests.tiny_onnx import write_tiny_model
+
+    model = write_tiny_model(tmp_path / "tiny.onnx", (64, 128), flip=True)
+    config = harness.EngineConfig(CPU_EP, "f32", 1)
+    session = harness.open_engine(model, config)
+    assert (session.provider, session.threads, session.precision) == (CPU_EP, 1, "f32")
+    assert config.describe() == "CPU f32, 1 threads, 1 streams"
+    assert session.predict(harness.read_frame(harness.DEFAULT_FRAME)).shape == (375, 1242)
