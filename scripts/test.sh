@@ -17,6 +17,7 @@ fi
 .venv/bin/ruff check .
 .venv/bin/ruff format --check .
 .venv/bin/mypy
+.venv/bin/lint-imports  # the layer contracts of pyproject.toml's [tool.importlinter]
 .venv/bin/python -m pytest "$@"
 
 PY=${PYTHON:-python3}
