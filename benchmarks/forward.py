@@ -36,7 +36,7 @@ from tqdm import tqdm
 
 from model.cli_common import OneLineArgumentParser
 from model.network import MonoResMatch, build_model
-from model.sizes import DEFAULT_NET_SIZE, SIZE_MULTIPLE
+from model.sizes import DEFAULT_NET_SIZE, SIZE_MULTIPLE, check_net_size
 
 PROG = "python -m benchmarks.forward"
 
@@ -121,8 +121,7 @@ def run_forward_benchmark(
 
     `threads` defaults to `torch.get_num_threads()`; the 1-thread row is left out when that is already 1.
     """
-    if height % SIZE_MULTIPLE or width % SIZE_MULTIPLE:
-        raise ValueError(f"H and W must be multiples of {SIZE_MULTIPLE}; got H={height}, W={width}")
+    check_net_size((height, width))
     if runs < 1 or warmup < 1:
         raise ValueError(f"runs and warmup must be >= 1; got runs={runs}, warmup={warmup}")
     threads = threads or torch.get_num_threads()
@@ -205,8 +204,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--warmup", type=int, default=1, help="untimed passes per configuration (default 1)")
     parser.add_argument("--threads", type=int, default=None, help="intra-op threads (default: torch's)")
     args = parser.parse_args(argv)
-    if args.height <= 0 or args.width <= 0 or args.height % SIZE_MULTIPLE or args.width % SIZE_MULTIPLE:
-        parser.error(f"--height and --width must be positive multiples of {SIZE_MULTIPLE}")
+    try:
+        check_net_size((args.height, args.width))
+    except ValueError as exc:
+        parser.error(f"--height and --width: {exc}")
     if args.runs < 1 or args.warmup < 1 or (args.threads is not None and args.threads < 1):
         parser.error("--runs, --warmup and --threads must be >= 1")
     rows = run_forward_benchmark(args.height, args.width, args.runs, args.threads, args.warmup)

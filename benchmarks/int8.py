@@ -9,8 +9,8 @@ onnxruntime's CPU EP.
 
 Timing: one frame (`--image`), `--warmup` untimed runs of each session, then `--runs` rounds in which every
 session runs once in turn, so a load spike on a shared machine hits all of them alike; median and p95 (nearest
-rank) per session and the ratio of each median to bf16's. `mrm-bench` times configurations one after the other,
-which on a machine shared with other jobs moves their ratio by ±20 %; this script is for the comparison.
+rank) per session and the ratio of each median to bf16's. Why interleaved: `mrm-bench` times configurations one
+after the other, so a load change between them moves their ratio; this script is for the comparison.
 
 Error per frame (`--images`, default: the packaged KITTI 2015 frame, `benchmarks.harness.DEFAULT_FRAME`, held
 out from the int8 calibration frames; give more frames with `--images`): mean |d - d_fp32| / mean |d_fp32| and max |d - d_fp32|

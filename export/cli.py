@@ -20,7 +20,7 @@ import tempfile
 from pathlib import Path
 
 from model.cli_common import CliError, OneLineArgumentParser, setup_logging
-from model.sizes import DEFAULT_NET_SIZE, SIZE_MULTIPLE
+from model.sizes import DEFAULT_NET_SIZE, check_net_size
 
 PROG = "mrm-export"
 log = logging.getLogger(PROG)
@@ -31,12 +31,10 @@ def net_size(text: str) -> tuple[int, int]:
     parts = text.lower().split("x")
     if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
         raise argparse.ArgumentTypeError(f"net size must be HxW, e.g. 384x1280 (got {text!r})")
-    height, width = int(parts[0]), int(parts[1])
-    if height <= 0 or width <= 0 or height % SIZE_MULTIPLE or width % SIZE_MULTIPLE:
-        raise argparse.ArgumentTypeError(
-            f"net size must be positive multiples of {SIZE_MULTIPLE} (got {height}x{width})"
-        )
-    return height, width
+    try:
+        return check_net_size((int(parts[0]), int(parts[1])))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def build_parser() -> OneLineArgumentParser:

@@ -22,6 +22,7 @@ from pathlib import Path
 from export.cli import net_size
 from export.weights_registry import BY_NAME, LICENCE_NOTE, MODELS, format_listing
 from model.cli_common import CliError, OneLineArgumentParser, setup_logging
+from model.sizes import DEFAULT_NET_SIZE
 
 PROG = "mrm-weights"
 log = logging.getLogger(PROG)
@@ -52,9 +53,9 @@ def build_parser() -> OneLineArgumentParser:
     fetch.add_argument(
         "--net-size",
         type=net_size,
-        default=(384, 1280),
+        default=DEFAULT_NET_SIZE,
         metavar="HxW",
-        help="network input size (default 384x1280, the reference's KITTI test size)",
+        help=f"network input size (default {DEFAULT_NET_SIZE[0]}x{DEFAULT_NET_SIZE[1]}, the reference's KITTI test size)",
     )
     fetch.add_argument(
         "--no-flip", action="store_true", help="single pass, no flip post-processing (the paper's 'no-pp')"

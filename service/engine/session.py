@@ -2,6 +2,10 @@
 
 The model must follow `service.contract` (checked on load: `check_io`, `parse_metadata` into `ModelInfo`).
 
+The project's one session factory: `load_session` opens the served session (provider fallback, warm-up);
+`open_exact` builds the same session on one named provider for the export's verification, the ONNX evaluation and
+the benchmarks; `inspect_model` reads a model's contract and metadata without compiling it.
+
 OpenVINO runs as mainline onnxruntime's plugin EP (`service.engine.openvino`), which compiles the graph with N fixed to 1;
 `predict_batch` runs a batch image by image there. An int8 model (an OpenVINO IR in an EPContext node,
 `mrm.quantization`) runs only on OpenVINO: on the CPU EP it fails to load, with the reason.
