@@ -280,11 +280,13 @@ def run(plan: Plan) -> list[Point]:
     return points
 
 
-def format_table(points: Sequence[Point]) -> str:
-    """Markdown: one row per point, throughput also per core and relative to 1 replica at the same clients."""
+def format_table(points: Sequence[Point], provider: str = "auto") -> str:
+    """Markdown: one row per point, throughput also per core and relative to 1 replica at the same clients. The
+    first column names what each replica ran: its MRM_PROVIDER setting (`provider`), one stream, the service's
+    precision, and the threads of the row."""
     single = {p.clients: p.frames_per_s for p in points if p.replicas == 1}
     rows = [
-        "| replicas x threads | clients | frames/s | frames/s per core | vs 1 replica | p50 s | p99 s | errors | peak RSS / replica (MiB) |",
+        f"| replicas x threads (MRM_PROVIDER={provider}, 1 stream, service precision) | clients | frames/s | frames/s per core | vs 1 replica | p50 s | p99 s | errors | peak RSS / replica (MiB) |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for p in points:
@@ -353,7 +355,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CliError as exc:
         sys.stderr.write(f"{PROG}: error: {exc}\n")
         return exc.exit_code
-    sys.stdout.write(format_table(points))
+    sys.stdout.write(format_table(points, args.provider))
     if args.json is not None:
         payload = [{**asdict(p), "frames_per_s": p.frames_per_s} for p in points]
         args.json.write_text(json.dumps({"command": " ".join(sys.argv), "points": payload}, indent=2))

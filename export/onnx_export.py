@@ -45,7 +45,7 @@ import torch
 from tqdm import tqdm
 
 from export.errors import ExportError
-from export.frames import VERIFY_FRAME, packaged_verify_frame, read_rgb
+from export.frames import packaged_verify_frame, read_rgb
 from export.wrapper import DisparityGraph, UncertaintyGraph
 from model.atomic import atomic_path
 from model.checkpoint import CheckpointError, load_checkpoint, read_checkpoint
@@ -75,8 +75,6 @@ EXPORTER = "torch.onnx.export(dynamo=False) (TorchScript)"
 #: Verification tolerances: max |onnx - torch| in px, and that divided by max |disparity|.
 ABS_TOL_PX = 1e-3
 REL_TOL = 1e-4
-
-__all__ = ["VERIFY_FRAME", "ExportError", "packaged_verify_frame", "read_rgb"]  # re-exported, used by callers
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".tif", ".tiff")
 
@@ -314,7 +312,7 @@ def check_contract(path: Path, provider: str = CPU_EP) -> ModelInfo:
 
 
 def default_verification_images() -> list[tuple[str, np.ndarray]]:
-    """The shipped KITTI frame (`VERIFY_FRAME`) at the three verification sizes (W x H): 1242x375 as recorded,
+    """The shipped KITTI frame (`export.frames.VERIFY_FRAME`) at the three verification sizes (W x H): 1242x375 as recorded,
     640x480 (INTER_AREA) and 1920x1080 (INTER_LINEAR) resized from it."""
     import cv2
 

@@ -44,7 +44,11 @@ def test_model_layer_alone_refuses_onnx_with_one_line(tmp_path: Path, capsys) ->
     with pytest.raises(SystemExit) as exc:
         evaluate.main(argv)
     err = capsys.readouterr().err.strip().splitlines()
-    assert exc.value.code == 1 and err[-1].startswith("mrm-evaluate: error:") and "export.evaluate_onnx" in err[-1]
+    assert (
+        exc.value.code == 1
+        and err[-1].startswith("mrm-evaluate: error:")
+        and "export.evaluate_onnx" in err[-1]
+    )
 
 
 def test_a_file_that_is_not_onnx_is_a_one_line_error(tmp_path: Path, capsys) -> None:

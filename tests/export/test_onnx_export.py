@@ -18,6 +18,7 @@ import pytest
 import torch
 
 import export.onnx_export as onnx_export
+from export import frames
 from export.cli import main
 from export.onnx_export import KITTI_BASELINE_M, KITTI_FOCAL_RATIO, ExportReport, export_model, read_rgb
 from model.checkpoint import load_checkpoint, save_checkpoint
@@ -337,7 +338,7 @@ def test_export_whose_metadata_the_service_refuses_is_not_written(
 
 def test_default_verification_images_come_from_the_package() -> None:
     """The shipped frame is the tests' KITTI frame, byte for byte, and the set has the three sizes."""
-    shipped = importlib.resources.files("export").joinpath("verify_data").joinpath(onnx_export.VERIFY_FRAME)
+    shipped = importlib.resources.files("export").joinpath("verify_data").joinpath(frames.VERIFY_FRAME)
     assert shipped.read_bytes() == KITTI_LEFT.read_bytes()
     images = onnx_export.default_verification_images()
     assert [image.shape for _, image in images] == [(375, 1242, 3), (480, 640, 3), (1080, 1920, 3)]
