@@ -51,6 +51,20 @@ def test_installed_wheel_exports_and_verifies_in_an_empty_directory(tmp_path: Pa
         text=True,
     )
     assert Path(where.stdout.strip()).is_relative_to(site)  # the wheel's package, not the worktree's
+    # the installed benchmarks (mrm-bench) take their frames from the wheel's package data, not from tests/
+    frames = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "from benchmarks import harness; print(*harness.packaged_frames(), sep='\\n')",
+        ],
+        env=env,
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+    )
+    shipped = [Path(line) for line in frames.stdout.splitlines()]
+    assert len(shipped) == 4 and all(p.is_file() and p.is_relative_to(site) for p in shipped), frames.stderr
     argv = ["-m", "export.cli", "--random-init", "--net-size", "128x256", "--output", "m.onnx"]
     done = subprocess.run(
         [sys.executable, *argv], env=env, cwd=cwd, capture_output=True, text=True, timeout=900
