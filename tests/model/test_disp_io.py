@@ -96,3 +96,17 @@ def test_read_stereo_image_modes(tmp_path: Path) -> None:
     assert got.dtype == np.uint16
     np.testing.assert_array_equal(got, deep)
     assert read_stereo_image(DATA / "middlebury2003_cones_Q/left.png").shape == (375, 450)
+
+
+def test_read_rgb_drops_alpha_and_expands_grey(tmp_path: Path) -> None:
+    from PIL import Image
+
+    from model.disp_io import read_rgb
+
+    rgba = np.zeros((4, 5, 4), np.uint8)
+    rgba[..., 0], rgba[..., 3] = 200, 10
+    Image.fromarray(rgba).save(tmp_path / "rgba.png")
+    Image.fromarray(np.full((4, 5), 77, np.uint8)).save(tmp_path / "grey.png")
+    assert read_rgb(tmp_path / "rgba.png").tolist() == np.tile([200, 0, 0], (4, 5, 1)).tolist()
+    grey = read_rgb(tmp_path / "grey.png")
+    assert grey.shape == (4, 5, 3) and grey.dtype == np.uint8 and (grey == 77).all()
