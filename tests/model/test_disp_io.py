@@ -13,6 +13,7 @@ from model.disp_io import (
     encode_disparity,
     read_disparity_png,
     read_pfm,
+    read_rgb,
     read_stereo_image,
     write_disparity_png,
 )
@@ -99,10 +100,6 @@ def test_read_stereo_image_modes(tmp_path: Path) -> None:
 
 
 def test_read_rgb_drops_alpha_and_expands_grey(tmp_path: Path) -> None:
-    from PIL import Image
-
-    from model.disp_io import read_rgb
-
     rgba = np.zeros((4, 5, 4), np.uint8)
     rgba[..., 0], rgba[..., 3] = 200, 10
     Image.fromarray(rgba).save(tmp_path / "rgba.png")
