@@ -18,6 +18,10 @@ def one_line(text: str, limit: int = MAX_DETAIL_CHARS) -> str:
     return flat if len(flat) <= limit else flat[: limit - 3] + "..."
 
 
+#: The status of a request whose client left before its answer (nginx's 499): counted, never sent.
+CLIENT_CLOSED_REQUEST = 499
+
+
 class ServiceError(Exception):
     """Base of every expected failure; `detail` (one line, `one_line`) is safe to show to the client."""
 

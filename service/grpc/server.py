@@ -28,10 +28,9 @@ from tritonclient.grpc import service_pb2 as pb
 from tritonclient.grpc import service_pb2_grpc
 
 from service.engine.session import DepthSession
+from service.engine.state import ServiceState, get_session
 from service.errors import ModelNotReadyError, OutputTooLargeError, QueueFullError, ServiceError
 from service.grpc.translate import infer_response, rest_body, tensor_metadata
-from service.http.deps import ServiceState, get_session
-from service.http.routes.v2 import SERVER_VERSION, status_of
 from service.maps.pipeline import Timings
 from service.protocols import v2
 
@@ -39,7 +38,7 @@ log = logging.getLogger(__name__)
 
 T = TypeVar("T")
 
-#: The gRPC status of each REST v2 status (service.http.routes.v2.status_of). 413 (a request or answer over
+#: The gRPC status of each REST v2 status (service.protocols.v2.status_of). 413 (a request or answer over
 #: its byte limit) is RESOURCE_EXHAUSTED, what grpc itself answers for a message over its size limit.
 GRPC_CODES: dict[int, grpc.StatusCode] = {
     400: grpc.StatusCode.INVALID_ARGUMENT,
@@ -59,7 +58,7 @@ RESPONSE_OVERHEAD_BYTES = 64 * 1024
 
 def grpc_code(exc: ServiceError) -> grpc.StatusCode:
     """The gRPC status for `exc`: that of its REST v2 status."""
-    return GRPC_CODES.get(status_of(exc), grpc.StatusCode.INVALID_ARGUMENT)
+    return GRPC_CODES.get(v2.status_of(exc), grpc.StatusCode.INVALID_ARGUMENT)
 
 
 def _trailing_metadata(exc: ServiceError) -> tuple[tuple[str, str], ...]:
@@ -184,7 +183,7 @@ class InferenceServicer(service_pb2_grpc.GRPCInferenceServiceServicer):
     ) -> pb.ServerMetadataResponse:
         async def metadata() -> pb.ServerMetadataResponse:
             return pb.ServerMetadataResponse(
-                name=v2.MODEL_NAME, version=SERVER_VERSION, extensions=list(v2.EXTENSIONS)
+                name=v2.MODEL_NAME, version=v2.SERVER_VERSION, extensions=list(v2.EXTENSIONS)
             )
 
         return await self._answer("ServerMetadata", context, metadata)

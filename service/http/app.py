@@ -16,15 +16,17 @@ from contextlib import asynccontextmanager, suppress
 
 from fastapi import FastAPI
 
+from service.contract import package_version
 from service.engine.limiter import InferenceLimiter
+from service.engine.metrics import ServiceMetrics
 from service.engine.session import DepthSession, SessionConfig, load_session
+from service.engine.state import ServiceState
 from service.errors import ModelLoadError
 from service.grpc.server import start_grpc_server
-from service.http.deps import ServiceState
 from service.http.docs import install_docs
 from service.http.guard import ResponseGuardMiddleware
 from service.http.handlers import install_exception_handlers
-from service.http.metrics import MetricsMiddleware, ServiceMetrics
+from service.http.metrics import MetricsMiddleware
 from service.http.page import install_page
 from service.http.routes import depth as routes_depth
 from service.http.routes import model as routes_model
@@ -101,7 +103,7 @@ def create_app(
     app = FastAPI(
         title="monoResMatch depth service",
         summary="Monocular depth (Tosi et al., CVPR 2019) from one image, on CPU with onnxruntime",
-        version="0.1.0",
+        version=package_version(),
         lifespan=lifespan,
         docs_url=None,
         redoc_url=None,

@@ -15,6 +15,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
 from service.errors import (
+    CLIENT_CLOSED_REQUEST,
     BadRequestError,
     BodyTimeoutError,
     BodyTooLargeError,
@@ -36,7 +37,6 @@ from service.errors import (
 
 log = logging.getLogger(__name__)
 
-CLIENT_CLOSED_REQUEST = 499
 
 # Looked up along the exception's MRO (`status_code_of`): a subclass without an entry gets its base's code.
 STATUS_CODES: dict[type[ServiceError], int] = {

@@ -31,7 +31,21 @@ from typing import TYPE_CHECKING, Annotated, Any
 import numpy as np
 from pydantic import BaseModel, Field, ValidationError
 
-from service.errors import BadRequestError, ImageTooLargeError, ImageTooSmallError, ServiceError
+from service.contract import package_version
+from service.errors import (
+    CLIENT_CLOSED_REQUEST,
+    BadRequestError,
+    BodyTimeoutError,
+    BodyTooLargeError,
+    ClientDisconnectedError,
+    ImageTooLargeError,
+    ImageTooSmallError,
+    InferenceTimeoutError,
+    ModelNotReadyError,
+    OutputTooLargeError,
+    QueueFullError,
+    ServiceError,
+)
 from service.maps.codec import MIN_SIDE_PX, OutputFormat
 from service.maps.pipeline import (
     Camera,
@@ -69,6 +83,25 @@ ParameterValue = str | bool | int | float
 
 class UnknownModelError(ServiceError):
     """The URL names a model or version this server does not serve (404)."""
+
+
+#: The version /v2 and gRPC report for the server (the package's).
+SERVER_VERSION = package_version()
+_STATUS: dict[type[ServiceError], int] = {
+    UnknownModelError: 404,
+    BodyTooLargeError: 413,
+    OutputTooLargeError: 413,
+    BodyTimeoutError: 408,
+    ClientDisconnectedError: CLIENT_CLOSED_REQUEST,
+    ModelNotReadyError: 503,
+    QueueFullError: 503,
+    InferenceTimeoutError: 504,
+}
+
+
+def status_of(exc: ServiceError) -> int:
+    """The v2 status of `exc`: its class's (or nearest base's) entry in _STATUS, else 400 (a bad request)."""
+    return next((_STATUS[cls] for cls in type(exc).__mro__ if cls in _STATUS), 400)
 
 
 class TensorError(BadRequestError):

@@ -22,44 +22,22 @@ from fastapi.routing import APIRoute
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.engine.session import DepthSession
+from service.engine.state import ServiceState, get_session
 from service.errors import (
-    BodyTimeoutError,
-    BodyTooLargeError,
-    ClientDisconnectedError,
-    InferenceTimeoutError,
-    ModelNotReadyError,
     OutputTooLargeError,
-    QueueFullError,
     ServiceError,
 )
-from service.http.deps import ServiceState, get_session, get_state
-from service.http.handlers import CLIENT_CLOSED_REQUEST
+from service.http.deps import get_state
 from service.maps.pipeline import Timings
 from service.protocols import v2
 
 PREFIX = "/v2"
-SERVER_VERSION = "0.1.0"
-_STATUS: dict[type[ServiceError], int] = {
-    v2.UnknownModelError: 404,
-    BodyTooLargeError: 413,
-    OutputTooLargeError: 413,
-    BodyTimeoutError: 408,
-    ClientDisconnectedError: CLIENT_CLOSED_REQUEST,
-    ModelNotReadyError: 503,
-    QueueFullError: 503,
-    InferenceTimeoutError: 504,
-}
-
-
-def status_of(exc: ServiceError) -> int:
-    """The v2 status of `exc`: its class's (or nearest base's) entry in _STATUS, else 400 (a bad request)."""
-    return next((_STATUS[cls] for cls in type(exc).__mro__ if cls in _STATUS), 400)
 
 
 def error_response(exc: ServiceError) -> JSONResponse:
     retry_after_s = getattr(exc, "retry_after_s", None)  # queue full, not ready, or past the deadline
     headers = {"Retry-After": str(retry_after_s)} if retry_after_s is not None else None
-    return JSONResponse({"error": exc.detail}, status_code=status_of(exc), headers=headers)
+    return JSONResponse({"error": exc.detail}, status_code=v2.status_of(exc), headers=headers)
 
 
 class _V2Route(APIRoute):
@@ -107,7 +85,7 @@ def _served(state: ServiceState, model_name: str, model_version: str | None) -> 
 
 @router.get("", summary="Server metadata", response_model=v2.ServerMetadata)
 async def server_metadata() -> v2.ServerMetadata:
-    return v2.ServerMetadata(name=v2.MODEL_NAME, version=SERVER_VERSION, extensions=list(v2.EXTENSIONS))
+    return v2.ServerMetadata(name=v2.MODEL_NAME, version=v2.SERVER_VERSION, extensions=list(v2.EXTENSIONS))
 
 
 @router.get("/health/live", summary="Server live: 200, empty body", response_class=Response)

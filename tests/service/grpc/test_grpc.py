@@ -22,9 +22,9 @@ from PIL import Image
 from tritonclient.grpc import service_pb2, service_pb2_grpc
 from tritonclient.utils import InferenceServerException
 
+from service.engine.metrics import STAGES
 from service.engine.session import DepthSession
 from service.http.app import load_configured_session
-from service.http.metrics import STAGES
 from service.settings import Settings
 from tests.conftest import KITTI_LEFT
 from tests.service.conftest import SERVE, ServerProcess, free_port, ready_server
