@@ -4,7 +4,7 @@
 # range would download a multi-GB CUDA build.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-EXTRAS=${1:-proxy,train,export,serve,dev,tf-import,weights,video}
+EXTRAS=${1:-proxy,train,export,serve,dev,tf-import,weights,video,ray}
 PY=${PYTHON:-python3}
 if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
