@@ -82,7 +82,7 @@ class CliEngine:
 
     def start(self, tag: str, port: int) -> Running:
         done = _run(
-            self.name, "run", "-d", "-e", f"MRM_PORT={port}", "-p", f"127.0.0.1:{port}:{port}", tag,
+            self.name, "run", "-d", "-e", f"MRM_PORT={port}", "-e", "MRM_GRPC_PORT=0", "-p", f"127.0.0.1:{port}:{port}", tag,
             timeout_s=120,
         )  # fmt: skip
         assert done.returncode == 0, done.stderr
@@ -133,7 +133,17 @@ class StandInEngine:
         )
 
     def start(self, tag: str, port: int) -> Running:
-        done = _run("bash", str(CONTAINER / "run-image.sh"), "-e", f"MRM_PORT={port}", tag, timeout_s=120)
+        # MRM_GRPC_PORT=0: on the host network the image's fixed gRPC port could be taken by another process
+        done = _run(
+            "bash",
+            str(CONTAINER / "run-image.sh"),
+            "-e",
+            f"MRM_PORT={port}",
+            "-e",
+            "MRM_GRPC_PORT=0",
+            tag,
+            timeout_s=120,
+        )
         assert done.returncode == 0, done.stderr
         found = dict(re.findall(r"^(PID|CONTAINER|LOG) (\S+)$", done.stdout, flags=re.MULTILINE))
         return Running(found["CONTAINER"], found["PID"], found["LOG"])
@@ -241,7 +251,7 @@ def _wait_ready(base_url: str, timeout_s: float) -> httpx.Response | None:
 def test_image_runs_non_root_and_serves_a_16_bit_png_of_the_right_size(engine: Engine, image: str) -> None:
     config = engine.config(image)
     assert config.user == "10001:10001"
-    assert "8000/tcp" in config.exposed_ports
+    assert "8000/tcp" in config.exposed_ports and "8081/tcp" in config.exposed_ports
     assert "service.healthcheck" in config.healthcheck
     port = free_port()
     running = engine.start(image, port)
