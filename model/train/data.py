@@ -31,13 +31,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-import cv2
 import numpy as np
 import torch
 from torch import Tensor
 from torch.utils.data import Dataset, Sampler
 
-from model.disp_io import read_disparity_png
+from model.disp_io import read_disparity_png, read_rgb
 from model.nearest import resize_nearest
 from model.sizes import DEFAULT_NET_SIZE
 
@@ -159,11 +158,11 @@ def cityscapes_rows(height: int) -> int:
 
 
 def _read_image(path: Path, where: str, role: str) -> np.ndarray:
-    """8-bit RGB (H, W, 3) uint8."""
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise DataError(f"{where}: cannot decode the {role} {path}")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    """8-bit RGB (H, W, 3) uint8, read by model/'s one image reader (`model.disp_io.read_rgb`)."""
+    try:
+        return read_rgb(path)
+    except (OSError, ValueError) as exc:
+        raise DataError(f"{where}: cannot decode the {role} {path}") from exc
 
 
 def _read_proxy_px(path: Path, where: str, role: str) -> np.ndarray:
