@@ -1,12 +1,11 @@
 """`python -m benchmarks.ray_throughput --model M.onnx`: images/s of `mrm-predict --engine ray` with 1 and with
 N actors, against the local engine (`--jobs 1`), in one process on a local Ray instance.
 
-Frames: the real RGB frames of tests/data (KITTI 2015, the three KITTI object frames, Middlebury, SceneFlow),
-`--copies` times each, written as PNG files. A round runs every engine once over all of them, the engines
+Frames: the real KITTI frames packaged with the export (`benchmarks.throughput.FRAMES`), `--copies` times each. A round runs every engine once over all of them, the engines
 alternating so a load spike hits each alike, and writes 16-bit PNGs (`service.offline.predict.process`, the
 work both engines share); each Ray run starts its actor pool, so an actor's session load is in its time,
 as it is in a `mrm-predict --engine ray` run. images/s per engine is the median over `--rounds` rounds; the
-ratio is over the local engine's. Standalone: it needs the `ray` extra and nothing of benchmarks/.
+ratio is over the local engine's. It needs the `ray` extra.
 """
 
 from __future__ import annotations
@@ -21,26 +20,10 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from benchmarks.throughput import copy_frames
+
 PROG = "benchmarks.ray_throughput"
-DATA = Path(__file__).resolve().parents[1] / "tests" / "data"
-FRAMES = (
-    DATA / "kitti2015_stereo_sample" / "training" / "image_2" / "000046_10.png",
-    *(DATA / "kitti_object_lidar_sample" / "training" / "image_2" / f"00000{i}.png" for i in range(3)),
-    DATA / "middlebury2003_cones_Q" / "left.png",
-    DATA / "sceneflow_flyingthings3d_sample" / "RGB_cleanpass" / "left" / "A-0032-0006.png",
-)
 LOCAL = "local --jobs 1"
-
-
-def copy_frames(folder: Path, copies: int) -> list[Path]:
-    """`copies` copies of each of FRAMES in `folder`."""
-    paths = []
-    for copy in range(copies):
-        for index, frame in enumerate(FRAMES):
-            path = folder / f"{copy:02d}_{index}_{frame.name}"
-            shutil.copyfile(frame, path)
-            paths.append(path)
-    return paths
 
 
 def engines(model: Path, actors: Sequence[int]) -> dict[str, Callable[[Sequence[Path], Path], int]]:

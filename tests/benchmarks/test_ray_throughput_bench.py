@@ -1,20 +1,13 @@
-"""`python -m benchmarks.ray_throughput`: its frames are the real ones, the table's ratio is the medians'
+"""`python -m benchmarks.ray_throughput`: the table's ratio is the medians'
 quotient over the local engine's, bad arguments exit 2 (a full run, Ray actors and all, is the benchmark's)."""
 
 from __future__ import annotations
 
 import statistics
-from pathlib import Path
 
 import pytest
 
 from benchmarks import ray_throughput as bench
-
-
-def test_the_frames_are_copies_of_the_sample_frames(tmp_path: Path) -> None:
-    frames = bench.copy_frames(tmp_path, 2)
-    assert len(frames) == 2 * len(bench.FRAMES)
-    assert [p.read_bytes() for p in frames[: len(bench.FRAMES)]] == [p.read_bytes() for p in bench.FRAMES]
 
 
 def test_the_ratio_is_the_medians_quotient() -> None:
