@@ -67,6 +67,12 @@ def build_parser() -> OneLineArgumentParser:
         "--opset", type=int, default=17, help="ONNX opset, 17..20 (default 17; TorchScript exporter)"
     )
     parser.add_argument(
+        "--deconv",
+        choices=["transposed", "subpixel"],
+        default="transposed",
+        help="deconvolutions as ConvTranspose (default) or as 3x3 conv + DepthToSpace (same function)",
+    )
+    parser.add_argument(
         "--verify-images",
         type=Path,
         metavar="DIR",
@@ -118,6 +124,7 @@ def _run(args: argparse.Namespace) -> int:
                 opset=args.opset,
                 seed=args.seed or 0,
                 verify_images=verify_images,
+                subpixel=args.deconv == "subpixel",
             )
             sys.stdout.write(format_cases(report.cases) + "\n")
             if args.quantize:

@@ -500,6 +500,17 @@ def _check_cases(cases: tuple[VerificationCase, ...]) -> None:
         )
 
 
+def _exported_graph(graph: DisparityGraph, subpixel: bool) -> DisparityGraph:
+    """The module that is exported: `graph` itself, or a copy with sub-pixel deconvolutions."""
+    if not subpixel:
+        return graph
+    from export.subpixel import subpixel_network
+
+    return DisparityGraph(
+        subpixel_network(graph.network), graph.net_size, graph.flip, graph.uncertainty
+    ).eval()
+
+
 def export_model(
     output: Path,
     *,
@@ -510,6 +521,7 @@ def export_model(
     seed: int = 0,
     verify_images: Sequence[Path] | None = None,
     extra_metadata: Mapping[str, str] | None = None,
+    subpixel: bool = False,
 ) -> ExportReport:
     """Export, check and verify; the model appears at `output` only if everything passed.
 
@@ -518,7 +530,8 @@ def export_model(
     `verify_images` (each at its own size) or, by default, `default_verification_images` (three sizes);
     every case must have max |diff| <= ABS_TOL_PX and max |diff| / max |disparity| <= REL_TOL.
     `extra_metadata` adds `mrm.*` keys of the caller's (e.g. `mrm.source_sha256`, the archive the weights came
-    from); it may not replace a key the export writes itself.
+    from); it may not replace a key the export writes itself. `subpixel=True` exports the deconvolutions as
+    sub-pixel convolutions (`export.subpixel`), verified against the unconverted network.
     Raises `CheckpointError` (bad checkpoint), `VerificationError` (mismatch, with the figures) or `ExportError`.
     """
     output = Path(output)
@@ -537,7 +550,7 @@ def export_model(
     metadata.update(_checked_extra_metadata(extra_metadata or {}, metadata))
     with atomic_path(output, suffix=".tmp.onnx") as tmp:
         log.info("[2/4] exporting with %s, opset %d, net size %dx%d", EXPORTER, opset, *net_size)
-        export_onnx(graph, tmp, opset)
+        export_onnx(_exported_graph(graph, subpixel), tmp, opset)
         log.info("[3/4] tidying, writing metadata, onnx.checker, the service's contract")
         finalize_model(tmp, metadata)
         check_contract(tmp)
