@@ -50,6 +50,12 @@ META_TRAIN_FOCAL_RATIO = "mrm.train_focal_ratio"  # focal length / image width o
 META_OPSET = "mrm.opset"
 META_SOURCE = "mrm.source"
 META_QUANTIZATION = "mrm.quantization"
+# int8 only (`export.quantize`): how it was quantized and where its error against fp32 was measured
+META_INT8_CPU_CLASS = "mrm.int8_cpu_class"  # `service.engine.cpu.cpu_class` of the exporting machine
+META_INT8_MEAN_REL_ERROR = "mrm.int8_mean_rel_error"  # mean per-pixel relative error, all held-out frames
+META_INT8_WORST_FRAME_REL_ERROR = "mrm.int8_worst_frame_rel_error"  # the worst frame's mean
+META_INT8_OVERFLOW_FIX = "mrm.int8_overflow_fix"  # NNCF overflow_fix: enable, first_layer, disable
+META_INT8_PRESET = "mrm.int8_preset"  # NNCF preset, e.g. performance
 REQUIRED_METADATA = (
     META_VERSION,
     META_TRAINED,

@@ -35,6 +35,7 @@ from service.contract import (
     parse_metadata,
     tensor_specs,
 )
+from service.engine.cpu import Int8Check, cpu_flags, model_int8_check
 from service.engine.openvino import add_openvino, available_providers, provider_options
 from service.errors import ModelLoadError
 from service.settings import Precision, Provider
@@ -82,18 +83,6 @@ def available_cores() -> int:
         return os.cpu_count() or 1
 
 
-def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> frozenset[str]:
-    """The CPU's feature flags (empty where /proc/cpuinfo is absent: not Linux)."""
-    try:
-        text = cpuinfo.read_text()
-    except OSError:
-        return frozenset()
-    for line in text.splitlines():
-        if line.startswith("flags"):
-            return frozenset(line.partition(":")[2].split())
-    return frozenset()
-
-
 def resolve_precision(precision: Precision, flags: frozenset[str] | None = None) -> str:
     """`auto` -> "bf16" where the CPU has one of BF16_CPU_FLAGS (where it is several times the fp32
     GEMM rate), else "f32"; explicit values are returned as they are."""
@@ -116,7 +105,13 @@ class DepthSession:
     """One onnxruntime session of a monoResMatch export. `predict` may be called from several threads."""
 
     def __init__(
-        self, session: ort.InferenceSession, info: ModelInfo, path: Path, threads: int, precision: str
+        self,
+        session: ort.InferenceSession,
+        info: ModelInfo,
+        path: Path,
+        threads: int,
+        precision: str,
+        int8: Int8Check | None = None,
     ) -> None:
         self._session = session
         self.info = info
@@ -129,6 +124,8 @@ class DepthSession:
         #: model (what NNCF quantized in int8, the rest at the hint)
         hint = precision if self.provider == OPENVINO_EP else "f32"
         self.precision = f"int8+{hint}" if META_QUANTIZATION in info.metadata else hint
+        #: an int8 model's accuracy on this CPU class (`service.engine.cpu.int8_check`); None for a float model
+        self.int8 = int8
         # Shrink the CPU arena back at the end of every run: without it the arena keeps the peak of the
         # largest image ever served (1.5 GB after warm-up at 384x1280); with it the extra regions are freed.
         self._run_options = ort.RunOptions()
@@ -261,7 +258,8 @@ def _open(
     start = time.perf_counter()
     session = _create(path, provider, threads, precision, config)
     info = check_model(session)
-    depth_session = DepthSession(session, info, path, threads, precision)
+    int8 = _checked_int8(info)
+    depth_session = DepthSession(session, info, path, threads, precision, int8)
     warm_s = depth_session.warm_up(warmup_runs)
     log.info(
         "loaded %s (%s) on %s (%s), %d threads, in %.2f s (warm-up: %d runs, %.2f s)",
@@ -275,6 +273,18 @@ def _open(
         warm_s,
     )
     return depth_session
+
+
+def _checked_int8(info: ModelInfo) -> Int8Check | None:
+    """The int8 check of `info` on this CPU (None: a float model), logged; ModelLoadError where the model is
+    known to be less accurate here than it was measured (`Int8Check.refused`)."""
+    int8 = model_int8_check(info.metadata, cpu_flags())
+    if int8 is None:
+        return None
+    if int8.refused:
+        raise ModelLoadError(f"refusing the int8 model: {int8.reason}")
+    (log.info if int8.status == "checked" else log.warning)("int8 %s: %s", int8.status, int8.reason)
+    return int8
 
 
 def one_line(exc: BaseException) -> str:

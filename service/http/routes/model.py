@@ -29,6 +29,11 @@ class ModelResponse(BaseModel):
     precision: str
     threads: int
     load_s: float | None
+    #: int8 models only (else None): how this CPU class relates to the one the int8 error was measured on
+    #: (`checked`, `equivalent`, `unrecorded`; a `worse` model is refused at load), that class, and why
+    int8_status: str | None = None
+    int8_checked_on: str | None = None
+    int8_reason: str | None = None
 
 
 @router.get(
@@ -56,4 +61,7 @@ async def model_info(session: SessionDep, state: StateDep) -> ModelResponse:
         precision=session.precision,
         threads=session.threads,
         load_s=state.load_s,
+        int8_status=session.int8.status if session.int8 else None,
+        int8_checked_on=session.int8.checked_on if session.int8 else None,
+        int8_reason=session.int8.reason if session.int8 else None,
     )
