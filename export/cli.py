@@ -98,6 +98,12 @@ def build_parser() -> OneLineArgumentParser:
         help="largest mean relative error of int8 against fp32 on the verification images that is written "
         "(default 0.01)",
     )
+    parser.add_argument(
+        "--int8-overflow-fix",
+        choices=["enable", "first_layer", "disable"],
+        default=None,
+        help="NNCF overflow_fix, 7-bit weights for CPUs without VNNI: every layer (default), first layer, none",
+    )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return parser
 
@@ -146,11 +152,14 @@ def _quantize(args: argparse.Namespace, fp32_path: Path, verify_images: list[Pat
     """int8 of the verified fp32 export at `fp32_path` into --output (evaluated on the verification images),
     its report to stdout."""
     from export.onnx_export import images_in
-    from export.quantize import MAX_REL_ERROR, format_report, quantize_model
+    from export.quantize import DEFAULT_OVERFLOW_FIX, MAX_REL_ERROR, format_report, quantize_model
 
     calibration = images_in(args.calibration_dir) if args.calibration_dir else None
     limit = MAX_REL_ERROR if args.max_int8_error is None else args.max_int8_error
-    report = quantize_model(fp32_path, args.output, calibration, verify_images, max_rel_error=limit)
+    fix = args.int8_overflow_fix or DEFAULT_OVERFLOW_FIX
+    report = quantize_model(
+        fp32_path, args.output, calibration, verify_images, max_rel_error=limit, overflow_fix=fix
+    )
     sys.stdout.write(format_report(report) + "\n")
 
 
@@ -165,8 +174,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.seed is not None and not args.random_init:
         parser.error("--seed only applies to --random-init")
-    if not args.quantize and (args.calibration_dir is not None or args.max_int8_error is not None):
-        parser.error("--calibration-dir and --max-int8-error only apply to --quantize int8")
+    int8_only = (args.calibration_dir, args.max_int8_error, args.int8_overflow_fix)
+    if not args.quantize and any(value is not None for value in int8_only):
+        parser.error(
+            "--calibration-dir, --max-int8-error and --int8-overflow-fix only apply to --quantize int8"
+        )
     if args.max_int8_error is not None and not args.max_int8_error >= 0:
         parser.error(f"--max-int8-error must be a fraction >= 0 (got {args.max_int8_error})")
     from export.onnx_export import MAX_OPSET, MIN_OPSET

@@ -39,7 +39,19 @@ import numpy as np
 from tqdm import tqdm
 
 from export.onnx_export import ExportError, check_contract, make_session, packaged_verify_frame, read_rgb
-from service.contract import CPU_EP, INPUT_NAME, META_QUANTIZATION, OPENVINO_EP, OUTPUT_NAME
+from service.contract import (
+    CPU_EP,
+    INPUT_NAME,
+    META_INT8_CPU_CLASS,
+    META_INT8_MEAN_REL_ERROR,
+    META_INT8_OVERFLOW_FIX,
+    META_INT8_PRESET,
+    META_INT8_WORST_FRAME_REL_ERROR,
+    META_QUANTIZATION,
+    OPENVINO_EP,
+    OUTPUT_NAME,
+)
+from service.engine.cpu import cpu_class, cpu_flags
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +64,12 @@ QUANTIZATION_TAG = "int8 NNCF 3.4 (PERFORMANCE preset, fast bias correction) Ope
 CALIBRATION_DATA = "calibration_data"
 #: The IR files' suffixes beside the wrapper.
 IR_SUFFIXES = (".xml", ".bin")
+#: NNCF's `overflow_fix` by its name here (`mrm.int8_overflow_fix`): 7-bit weights on every layer, on the
+#: first layer only (NNCF's default), or nowhere. Why: without VNNI, oneDNN sums u8 x s8 pairs in a saturating
+#: 16-bit intermediate; 7-bit weights keep every pair in range (`service.engine.cpu`).
+OVERFLOW_FIXES = ("enable", "first_layer", "disable")
+DEFAULT_OVERFLOW_FIX = "enable"
+PRESET = "performance"
 
 
 @dataclass(frozen=True)
@@ -63,6 +81,11 @@ class QuantizationReport:
     evaluation_images: int
     fake_quantize_nodes: int
     mean_rel_error: float
+    #: the largest of the images' own mean relative errors
+    worst_image_rel_error: float
+    #: `service.engine.cpu.cpu_class` of the machine that measured the errors
+    cpu_class: str
+    overflow_fix: str
     p99_rel_error: float
     max_abs_error_px: float
 
@@ -86,11 +109,16 @@ def relative_errors(fp32_px: np.ndarray, int8_px: np.ndarray) -> np.ndarray:
     return (np.abs(int8_px.astype(np.float64) - fp32_px) / np.maximum(reference, floor)).ravel()
 
 
-def quantize_ir(fp32_model: Path, calibration_images: Sequence[Path]) -> Any:
+def quantize_ir(
+    fp32_model: Path, calibration_images: Sequence[Path], overflow_fix: str = DEFAULT_OVERFLOW_FIX
+) -> Any:
     """The NNCF int8 `openvino.Model` of the fp32 ONNX at `fp32_model`, calibrated on `calibration_images`
-    (each at its own size, one (1, H, W, 3) uint8 batch each)."""
+    (each at its own size, one (1, H, W, 3) uint8 batch each), with `overflow_fix` (one of OVERFLOW_FIXES)."""
     import nncf
     import openvino as ov
+
+    fixes = {"enable": nncf.OverflowFix.ENABLE, "first_layer": nncf.OverflowFix.FIRST_LAYER}
+    fix = fixes.get(overflow_fix, nncf.OverflowFix.DISABLE)
 
     model = ov.Core().read_model(str(fp32_model))
     model.reshape({INPUT_NAME: ov.PartialShape([1, -1, -1, 3])})
@@ -101,12 +129,13 @@ def quantize_ir(fp32_model: Path, calibration_images: Sequence[Path]) -> Any:
         preset=nncf.QuantizationPreset.PERFORMANCE,
         fast_bias_correction=True,
         subset_size=len(frames),
+        advanced_parameters=nncf.AdvancedQuantizationParameters(overflow_fix=fix),
     )
 
 
-def wrapper_model(fp32_model: Path, xml_name: str) -> Any:
+def wrapper_model(fp32_model: Path, xml_name: str, int8_metadata: dict[str, str] | None = None) -> Any:
     """The one-node EPContext ONNX naming the IR `xml_name` (relative to the wrapper's folder), with the fp32
-    graph's inputs, outputs, opsets and metadata plus `mrm.quantization`."""
+    graph's inputs, outputs, opsets and metadata plus `mrm.quantization` and `int8_metadata`."""
     import onnx
     from onnx import helper
 
@@ -129,7 +158,20 @@ def wrapper_model(fp32_model: Path, xml_name: str) -> Any:
     for prop in fp32.metadata_props:
         wrapper.metadata_props.add(key=prop.key, value=prop.value)
     wrapper.metadata_props.add(key=META_QUANTIZATION, value=QUANTIZATION_TAG)
+    for key, value in (int8_metadata or {}).items():
+        wrapper.metadata_props.add(key=key, value=value)
     return wrapper
+
+
+def int8_metadata(report: QuantizationReport) -> dict[str, str]:
+    """The `mrm.int8_*` keys of a measured int8 model (`service.contract`)."""
+    return {
+        META_INT8_CPU_CLASS: report.cpu_class,
+        META_INT8_MEAN_REL_ERROR: f"{report.mean_rel_error:.4e}",
+        META_INT8_WORST_FRAME_REL_ERROR: f"{report.worst_image_rel_error:.4e}",
+        META_INT8_OVERFLOW_FIX: report.overflow_fix,
+        META_INT8_PRESET: PRESET,
+    }
 
 
 def _run_all(model: Path, images: Sequence[Path], provider: str) -> list[np.ndarray]:
@@ -146,25 +188,28 @@ def _run_all(model: Path, images: Sequence[Path], provider: str) -> list[np.ndar
     ]
 
 
-def _write_int8(fp32_model: Path, target: Path, calibration_images: Sequence[Path]) -> int:
+def _write_int8(fp32_model: Path, target: Path, calibration_images: Sequence[Path], overflow_fix: str) -> int:
     """The IR beside `target` and the wrapper at `target`; the number of FakeQuantize nodes."""
     import onnx
     import openvino as ov
 
-    log.info("quantize: NNCF calibration on %d images", len(calibration_images))
-    quantized = quantize_ir(fp32_model, calibration_images)
+    log.info(
+        "quantize: NNCF calibration on %d images (overflow_fix %s)", len(calibration_images), overflow_fix
+    )
+    quantized = quantize_ir(fp32_model, calibration_images, overflow_fix)
     xml, _ = ir_paths(target)
     ov.save_model(quantized, str(xml))
     onnx.save(wrapper_model(fp32_model, xml.name), str(target))
     return sum(1 for op in quantized.get_ops() if op.get_type_name() == "FakeQuantize")
 
 
-def _errors(fp32_model: Path, int8_model: Path, images: Sequence[Path]) -> tuple[np.ndarray, float]:
-    """(per-pixel relative errors, max |diff| px) of the int8 model on OpenVINO against fp32 on the CPU EP."""
+def _errors(fp32_model: Path, int8_model: Path, images: Sequence[Path]) -> tuple[list[np.ndarray], float]:
+    """(per-pixel relative errors of each image, max |diff| px) of the int8 model on OpenVINO against fp32 on
+    the CPU EP."""
     fp32_px = _run_all(fp32_model, images, CPU_EP)  # one session at a time: each holds GBs at 384x1280
     int8_px = _run_all(int8_model, images, OPENVINO_EP)
     pairs = list(zip(fp32_px, int8_px, strict=True))
-    rel = np.concatenate([relative_errors(ref, got) for ref, got in pairs])
+    rel = [relative_errors(ref, got) for ref, got in pairs]
     return rel, max(float(np.abs(got.astype(np.float64) - ref).max()) for ref, got in pairs)
 
 
@@ -190,13 +235,18 @@ def quantize_model(
     evaluation_images: Sequence[Path] | None = None,
     *,
     max_rel_error: float = MAX_REL_ERROR,
+    overflow_fix: str = DEFAULT_OVERFLOW_FIX,
 ) -> QuantizationReport:
     """Write the int8 model of `fp32_model` to `output` (+ its IR, module docstring) and measure it.
 
     `calibration_images` default to the packaged frames (`packaged_calibration_images`), `evaluation_images` to
     the packaged verification frame (`export.onnx_export.packaged_verify_frame`), which is not one of them.
+    `overflow_fix` is NNCF's (OVERFLOW_FIXES). The wrapper records this machine's CPU class, the errors and how
+    it was quantized (`int8_metadata`).
     Raises `ExportError` (one line; nothing written) when there is nothing to calibrate or evaluate on, when the
     wrapper breaks the contract, or when the mean relative error exceeds `max_rel_error`."""
+    if overflow_fix not in OVERFLOW_FIXES:
+        raise ExportError(f"overflow_fix must be one of {', '.join(OVERFLOW_FIXES)} (got {overflow_fix!r})")
     if calibration_images is None:
         calibration_images = packaged_calibration_images()
     if evaluation_images is None:
@@ -207,25 +257,38 @@ def quantize_model(
     with tempfile.TemporaryDirectory(prefix=".mrm-int8-", dir=output.resolve().parent) as folder:
         tmp = Path(folder) / output.name
         try:
-            fake_quantize = _write_int8(Path(fp32_model), tmp, calibration_images)
+            fake_quantize = _write_int8(Path(fp32_model), tmp, calibration_images, overflow_fix)
             check_contract(tmp, OPENVINO_EP)
             log.info("quantize: int8 vs fp32 on %d images", len(evaluation_images))
-            rel, max_abs = _errors(Path(fp32_model), tmp, evaluation_images)
-            _check_error(float(rel.mean()), max_rel_error, len(evaluation_images))
+            per_image, max_abs = _errors(Path(fp32_model), tmp, evaluation_images)
+            rel = np.concatenate(per_image)
+            report = QuantizationReport(
+                output=output,
+                calibration_images=len(calibration_images),
+                evaluation_images=len(evaluation_images),
+                fake_quantize_nodes=fake_quantize,
+                mean_rel_error=float(rel.mean()),
+                worst_image_rel_error=max(float(image.mean()) for image in per_image),
+                cpu_class=cpu_class(cpu_flags()),
+                overflow_fix=overflow_fix,
+                p99_rel_error=float(np.percentile(rel, 99)),
+                max_abs_error_px=max_abs,
+            )
+            _check_error(report.mean_rel_error, max_rel_error, len(evaluation_images))
+            _record(Path(fp32_model), tmp, report)
         except ExportError:
             raise
         except Exception as exc:  # NNCF, OpenVINO and onnxruntime raise many types
             raise ExportError(f"int8 failed: {' '.join(str(exc).split())[:300]}; nothing written") from exc
         _move_into_place(Path(folder), output)
-    return QuantizationReport(
-        output=output,
-        calibration_images=len(calibration_images),
-        evaluation_images=len(evaluation_images),
-        fake_quantize_nodes=fake_quantize,
-        mean_rel_error=float(rel.mean()),
-        p99_rel_error=float(np.percentile(rel, 99)),
-        max_abs_error_px=max_abs,
-    )
+    return report
+
+
+def _record(fp32_model: Path, wrapper: Path, report: QuantizationReport) -> None:
+    """Rewrite the wrapper at `wrapper` with the measured `int8_metadata`."""
+    import onnx
+
+    onnx.save(wrapper_model(fp32_model, ir_paths(wrapper)[0].name, int8_metadata(report)), str(wrapper))
 
 
 def format_report(report: QuantizationReport) -> str:
@@ -235,8 +298,9 @@ def format_report(report: QuantizationReport) -> str:
         [
             f"int8: NNCF placed {report.fake_quantize_nodes} FakeQuantize nodes; calibration "
             f"{report.calibration_images} images; IR {xml.name} + {binary.name} beside {report.output.name}",
-            f"int8 vs fp32 on {report.evaluation_images} held-out images: mean rel error "
-            f"{report.mean_rel_error:.3e}, p99 rel error {report.p99_rel_error:.3e}, "
+            f"int8 vs fp32 on {report.evaluation_images} held-out images ({report.cpu_class} CPU, overflow_fix "
+            f"{report.overflow_fix}): mean rel error {report.mean_rel_error:.3e} (worst image "
+            f"{report.worst_image_rel_error:.3e}), p99 rel error {report.p99_rel_error:.3e}, "
             f"max |diff| {report.max_abs_error_px:.3e} px (speed: mrm-bench --configs openvino-int8)",
         ]
     )

@@ -18,11 +18,27 @@ import pytest
 import torch
 
 from export.cli import main
-from export.onnx_export import read_rgb
-from export.quantize import QUANTIZATION_TAG, ir_paths, packaged_calibration_images, relative_errors
+from export.onnx_export import ExportError, read_rgb
+from export.quantize import (
+    DEFAULT_OVERFLOW_FIX,
+    QUANTIZATION_TAG,
+    ir_paths,
+    packaged_calibration_images,
+    quantize_model,
+    relative_errors,
+)
 from export.wrapper import DisparityGraph
 from model.checkpoint import load_checkpoint
-from service.contract import CPU_EP, OPENVINO_EP
+from service.contract import (
+    CPU_EP,
+    META_INT8_CPU_CLASS,
+    META_INT8_MEAN_REL_ERROR,
+    META_INT8_OVERFLOW_FIX,
+    META_INT8_PRESET,
+    META_INT8_WORST_FRAME_REL_ERROR,
+    OPENVINO_EP,
+)
+from service.engine.cpu import cpu_class, cpu_flags
 from service.engine.session import SessionConfig, load_session, resolve_precision
 from service.errors import ModelLoadError
 from tests.conftest import DATA
@@ -93,6 +109,24 @@ def test_int8_export_is_an_epcontext_wrapper_of_an_nncf_ir(quantized) -> None:
     assert "mean rel error" in printed and f"{len(fake_quantize)} FakeQuantize" in printed
 
 
+def test_int8_metadata_records_the_cpu_class_the_errors_and_the_quantization(quantized) -> None:
+    output, _, printed = quantized
+    meta = {p.key: p.value for p in onnx.load(str(output)).metadata_props}
+    assert meta[META_INT8_CPU_CLASS] == cpu_class(cpu_flags())
+    assert (meta[META_INT8_OVERFLOW_FIX], meta[META_INT8_PRESET]) == (DEFAULT_OVERFLOW_FIX, "performance")
+    mean, worst = float(meta[META_INT8_MEAN_REL_ERROR]), float(meta[META_INT8_WORST_FRAME_REL_ERROR])
+    assert 0 < mean <= worst <= 1, (
+        mean,
+        worst,
+    )  # the worst image's mean is at least the mean over all images
+    assert f"mean rel error {mean:.3e} (worst image {worst:.3e})" in printed
+
+
+def test_an_unknown_overflow_fix_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(ExportError, match="overflow_fix must be one of enable, first_layer, disable"):
+        quantize_model(tmp_path / "fp32.onnx", tmp_path / "int8.onnx", overflow_fix="always")
+
+
 def test_service_runs_int8_on_openvino_close_to_fp32_pytorch_on_held_out_images(quantized) -> None:
     output, checkpoint, _ = quantized
     graph = DisparityGraph(load_checkpoint(checkpoint), NET_SIZE, True).eval()
@@ -142,7 +176,9 @@ def test_empty_calibration_dir_fails_in_one_line(tmp_path: Path, capsys) -> None
     assert err[-1].startswith("mrm-export: error: no images") and not (tmp_path / "m.onnx").exists()
 
 
-@pytest.mark.parametrize("flag", [["--calibration-dir", "."], ["--max-int8-error", "0.01"]])
+@pytest.mark.parametrize(
+    "flag", [["--calibration-dir", "."], ["--max-int8-error", "0.01"], ["--int8-overflow-fix", "enable"]]
+)
 def test_int8_options_need_quantize(flag: list[str], tmp_path: Path, capsys) -> None:
     with pytest.raises(SystemExit) as exc:
         main(["--random-init", "--output", str(tmp_path / "m.onnx"), *flag])
