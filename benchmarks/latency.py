@@ -704,17 +704,10 @@ def _http_job(
 def machine_info() -> dict[str, Any]:
     import onnxruntime as ort
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as handle:
-            for line in handle:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
+    from service.engine.cpu import cpu_flags, describe_cpu
+
     return {
-        "cpu": cpu,
+        "cpu": describe_cpu(cpu_flags()),  # model name; int8 class (the ISA flags that decide it)
         "cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
         "onnxruntime": ort.__version__,
         "providers": available_providers(),
