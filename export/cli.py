@@ -100,9 +100,10 @@ def build_parser() -> OneLineArgumentParser:
     )
     parser.add_argument(
         "--int8-overflow-fix",
-        choices=["enable", "first_layer", "disable"],
+        choices=["auto", "enable", "first_layer", "disable"],
         default=None,
-        help="NNCF overflow_fix, 7-bit weights for CPUs without VNNI: every layer (default), first layer, none",
+        help="NNCF overflow_fix (7-bit weights, for CPUs without VNNI) on every layer, the first, none; "
+        "auto (default): first_layer where this CPU has VNNI or AMX, else enable",
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return parser

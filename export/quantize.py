@@ -51,7 +51,7 @@ from service.contract import (
     OPENVINO_EP,
     OUTPUT_NAME,
 )
-from service.engine.cpu import cpu_class, cpu_flags
+from service.engine.cpu import EXACT_INT8_CLASSES, cpu_class, cpu_flags
 
 log = logging.getLogger(__name__)
 
@@ -68,7 +68,10 @@ IR_SUFFIXES = (".xml", ".bin")
 #: first layer only (NNCF's default), or nowhere. Why: without VNNI, oneDNN sums u8 x s8 pairs in a saturating
 #: 16-bit intermediate; 7-bit weights keep every pair in range (`service.engine.cpu`).
 OVERFLOW_FIXES = ("enable", "first_layer", "disable")
-DEFAULT_OVERFLOW_FIX = "enable"
+#: `auto` (`resolve_overflow_fix`): first_layer where this CPU has exact int8 dot products (VNNI, AMX: there 7-bit
+#: weights on every layer only cost accuracy, docs/export.md), enable elsewhere (the 16-bit sums saturate).
+AUTO_OVERFLOW_FIX = "auto"
+DEFAULT_OVERFLOW_FIX = AUTO_OVERFLOW_FIX
 PRESET = "performance"
 
 
@@ -109,8 +112,15 @@ def relative_errors(fp32_px: np.ndarray, int8_px: np.ndarray) -> np.ndarray:
     return (np.abs(int8_px.astype(np.float64) - fp32_px) / np.maximum(reference, floor)).ravel()
 
 
+def resolve_overflow_fix(overflow_fix: str, cpu: str) -> str:
+    """`overflow_fix` with `auto` resolved for the CPU class `cpu` (`service.engine.cpu.cpu_class`)."""
+    if overflow_fix != AUTO_OVERFLOW_FIX:
+        return overflow_fix
+    return "first_layer" if cpu in EXACT_INT8_CLASSES else "enable"
+
+
 def quantize_ir(
-    fp32_model: Path, calibration_images: Sequence[Path], overflow_fix: str = DEFAULT_OVERFLOW_FIX
+    fp32_model: Path, calibration_images: Sequence[Path], overflow_fix: str = "first_layer"
 ) -> Any:
     """The NNCF int8 `openvino.Model` of the fp32 ONNX at `fp32_model`, calibrated on `calibration_images`
     (each at its own size, one (1, H, W, 3) uint8 batch each), with `overflow_fix` (one of OVERFLOW_FIXES)."""
@@ -241,12 +251,15 @@ def quantize_model(
 
     `calibration_images` default to the packaged frames (`packaged_calibration_images`), `evaluation_images` to
     the packaged verification frame (`export.onnx_export.packaged_verify_frame`), which is not one of them.
-    `overflow_fix` is NNCF's (OVERFLOW_FIXES). The wrapper records this machine's CPU class, the errors and how
+    `overflow_fix` is NNCF's (OVERFLOW_FIXES, or `auto`: `resolve_overflow_fix` for this CPU). The wrapper records this machine's CPU class, the errors and how
     it was quantized (`int8_metadata`).
     Raises `ExportError` (one line; nothing written) when there is nothing to calibrate or evaluate on, when the
     wrapper breaks the contract, or when the mean relative error exceeds `max_rel_error`."""
-    if overflow_fix not in OVERFLOW_FIXES:
-        raise ExportError(f"overflow_fix must be one of {', '.join(OVERFLOW_FIXES)} (got {overflow_fix!r})")
+    if overflow_fix not in (*OVERFLOW_FIXES, AUTO_OVERFLOW_FIX):
+        choices = ", ".join((*OVERFLOW_FIXES, AUTO_OVERFLOW_FIX))
+        raise ExportError(f"overflow_fix must be one of {choices} (got {overflow_fix!r})")
+    here = cpu_class(cpu_flags())
+    overflow_fix = resolve_overflow_fix(overflow_fix, here)
     if calibration_images is None:
         calibration_images = packaged_calibration_images()
     if evaluation_images is None:
@@ -269,7 +282,7 @@ def quantize_model(
                 fake_quantize_nodes=fake_quantize,
                 mean_rel_error=float(rel.mean()),
                 worst_image_rel_error=max(float(image.mean()) for image in per_image),
-                cpu_class=cpu_class(cpu_flags()),
+                cpu_class=here,
                 overflow_fix=overflow_fix,
                 p99_rel_error=float(np.percentile(rel, 99)),
                 max_abs_error_px=max_abs,

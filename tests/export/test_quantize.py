@@ -26,6 +26,7 @@ from export.quantize import (
     packaged_calibration_images,
     quantize_model,
     relative_errors,
+    resolve_overflow_fix,
 )
 from export.wrapper import DisparityGraph
 from model.checkpoint import load_checkpoint
@@ -113,7 +114,8 @@ def test_int8_metadata_records_the_cpu_class_the_errors_and_the_quantization(qua
     output, _, printed = quantized
     meta = {p.key: p.value for p in onnx.load(str(output)).metadata_props}
     assert meta[META_INT8_CPU_CLASS] == cpu_class(cpu_flags())
-    assert (meta[META_INT8_OVERFLOW_FIX], meta[META_INT8_PRESET]) == (DEFAULT_OVERFLOW_FIX, "performance")
+    resolved = resolve_overflow_fix(DEFAULT_OVERFLOW_FIX, cpu_class(cpu_flags()))
+    assert (meta[META_INT8_OVERFLOW_FIX], meta[META_INT8_PRESET]) == (resolved, "performance")
     mean, worst = float(meta[META_INT8_MEAN_REL_ERROR]), float(meta[META_INT8_WORST_FRAME_REL_ERROR])
     assert 0 < mean <= worst <= 1, (
         mean,
@@ -122,8 +124,16 @@ def test_int8_metadata_records_the_cpu_class_the_errors_and_the_quantization(qua
     assert f"mean rel error {mean:.3e} (worst image {worst:.3e})" in printed
 
 
+def test_auto_overflow_fix_is_first_layer_only_with_exact_int8_dot_products() -> None:
+    assert [resolve_overflow_fix("auto", cpu) for cpu in ("amx", "avx512_vnni", "avx_vnni")] == [
+        "first_layer"
+    ] * 3
+    assert [resolve_overflow_fix("auto", cpu) for cpu in ("avx512", "avx2", "other")] == ["enable"] * 3
+    assert resolve_overflow_fix("disable", "avx512") == "disable"
+
+
 def test_an_unknown_overflow_fix_is_refused(tmp_path: Path) -> None:
-    with pytest.raises(ExportError, match="overflow_fix must be one of enable, first_layer, disable"):
+    with pytest.raises(ExportError, match="overflow_fix must be one of enable, first_layer, disable, auto"):
         quantize_model(tmp_path / "fp32.onnx", tmp_path / "int8.onnx", overflow_fix="always")
 
 
