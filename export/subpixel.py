@@ -11,7 +11,8 @@ to float rounding.
 
 Cost: 9 * s^2 multiply-adds per input pixel and channel pair instead of k^2 (2.25x for both kernels, the zero
 taps included), traded for a plain convolution and a DepthToSpace in place of the runtime's deconvolution
-kernel. Whether that is faster is the runtime's business: benchmarks/subpixel.py measures it.
+kernel. Whether that is faster depends on the runtime: `python -m benchmarks.interleaved` compares the two
+exports (`mrm-export --deconv subpixel`); docs/benchmarks.md has the figures.
 """
 
 from __future__ import annotations
