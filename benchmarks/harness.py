@@ -30,13 +30,12 @@ import numpy as np
 from export.errors import ExportError
 from export.frames import decode_rgb, packaged_calibration_images, packaged_verify_frame, read_rgb
 from model.cli_common import CliError
-from service.engine.session import DepthSession, SessionConfig, cpu_flags, one_line, open_exact
+from service.engine.cpu import ISA_FLAGS, cpu_class, cpu_flags, cpu_model_name
+from service.engine.session import DepthSession, SessionConfig, one_line, open_exact
 from service.settings import Precision
 
 #: The default frame of every benchmark: KITTI 2015 000046_10, 1242x375 (package data).
 DEFAULT_FRAME = packaged_verify_frame()
-#: The CPU flags that decide which kernels OpenVINO and onnxruntime pick (bf16 and int8 matrix units).
-ISA_FLAGS = ("avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16", "amx_int8")
 _REASON_CHARS = 300
 
 
@@ -269,21 +268,10 @@ def stop_server(process: subprocess.Popen[bytes]) -> None:
 # ----------------------------------------------------------------------------------------------- machine
 
 
-def cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
-    """The CPU's model name (/proc/cpuinfo), else what `platform` knows."""
-    try:
-        with open(cpuinfo, encoding="utf-8") as handle:
-            for line in handle:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def machine_info() -> dict[str, Any]:
-    """The machine a report was measured on: CPU model, cores, which `ISA_FLAGS` it has, onnxruntime and its
-    providers, Python, and the 1-minute load average now."""
+    """The machine a report was measured on: CPU model, cores, its int8 class and which of
+    `service.engine.cpu.ISA_FLAGS` it has, onnxruntime and its providers, Python, and the 1-minute load average
+    now."""
     import onnxruntime as ort
 
     from service.engine.openvino import available_providers
@@ -291,8 +279,9 @@ def machine_info() -> dict[str, Any]:
 
     flags = cpu_flags()
     return {
-        "cpu": cpu_model(),
+        "cpu": cpu_model_name(),
         "cores": available_cores(),
+        "class": cpu_class(flags),
         "isa": [flag for flag in ISA_FLAGS if flag in flags],
         "onnxruntime": ort.__version__,
         "providers": available_providers(),
@@ -305,6 +294,7 @@ def describe_machine(machine: Mapping[str, Any]) -> str:
     """One header line of `machine_info`."""
     isa = ", ".join(machine.get("isa") or ()) or "none of " + "/".join(ISA_FLAGS)
     return (
-        f"machine: {machine['cpu']}, {machine['cores']} cores, ISA {isa}; onnxruntime {machine['onnxruntime']} "
+        f"machine: {machine['cpu']}, {machine['cores']} cores, class {machine.get('class', '?')}, ISA {isa}; "
+        f"onnxruntime {machine['onnxruntime']} "
         f"({', '.join(machine['providers'])})"
     )

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from benchmarks import harness
+from service.engine.cpu import ISA_FLAGS, cpu_class, cpu_flags, cpu_model_name
 from tests.conftest import KITTI_LEFT
 
 
@@ -53,11 +54,12 @@ def test_an_unreadable_frame_is_a_one_line_cli_error(tmp_path: Path) -> None:
 def test_machine_line_names_the_cpu_and_the_isa_flags_it_has(tmp_path: Path) -> None:
     cpuinfo = tmp_path / "cpuinfo"
     cpuinfo.write_text("processor\t: 0\nmodel name\t: Test CPU 9000\nflags\t\t: fpu avx512f amx_bf16\n")
-    assert harness.cpu_model(cpuinfo) == "Test CPU 9000"
+    assert cpu_model_name(cpuinfo) == "Test CPU 9000"
     machine = harness.machine_info()
-    assert set(machine["isa"]) <= set(harness.ISA_FLAGS)
-    line = harness.describe_machine({**machine, "cpu": "Test CPU 9000", "isa": ["avx512f", "amx_bf16"]})
-    assert line.startswith("machine: Test CPU 9000, ") and "ISA avx512f, amx_bf16;" in line
+    assert set(machine["isa"]) <= set(ISA_FLAGS) and machine["class"] == cpu_class(cpu_flags())
+    fake = {**machine, "cpu": "Test CPU 9000", "class": "avx512", "isa": ["avx512f", "amx_bf16"]}
+    line = harness.describe_machine(fake)
+    assert line.startswith("machine: Test CPU 9000, ") and "class avx512, ISA avx512f, amx_bf16;" in line
 
 
 def test_engine_rows_run_the_served_session(tmp_path: Path) -> None:
