@@ -390,12 +390,13 @@ def _local(args: argparse.Namespace, todo: Sequence[Item], options: PredictOptio
 
 def _ray(args: argparse.Namespace, todo: Sequence[Item], options: PredictOptions, outcome: Outcome) -> None:
     """Run the items on Ray actors (`service.offline.ray_engine`); exits 1 with one line if Ray cannot."""
-    from service.offline.ray_engine import RayEngineError, run_ray
+    from service.offline.ray_engine import RayEngineError, reach, run_ray
 
     config = SessionConfig(provider=args.provider, threads=args.threads)
-    # the model is checked here first: an actor that cannot load it dies inside Ray, with pages of traces
-    _load(args.model, replace(config, threads=1), options)
     try:
+        reach(args.ray_address)  # an unreachable cluster fails at once, before the model loads
+        # the model is checked here first: an actor that cannot load it dies inside Ray, with pages of traces
+        _load(args.model, replace(config, threads=1), options)
         failures, focal_sources = run_ray(todo, options, args.model, config, args.ray_address, args.actors)
     except RayEngineError as exc:
         fail(PROG, exc.detail)

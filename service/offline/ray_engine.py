@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import os
+import socket
 import sys
 import warnings
 from collections import Counter
@@ -30,6 +31,16 @@ from service.maps.pipeline import check_request
 
 if TYPE_CHECKING:
     from service.offline.predict import Item, PredictOptions
+
+#: Seconds to wait for a TCP connection to a named cluster (and for Ray to reach its GCS): `ray.init` on an
+#: address where nothing listens retries for minutes before it gives up.
+CONNECT_TIMEOUT_S = 5.0
+#: Attempts `ray.init` makes to reach a named cluster's GCS, each bounded by Ray's own RPC timeouts (Ray's
+#: default is 20: minutes where a port answers but is no GCS). Set through Ray's RAY_gcs_server_port_wait_time_s
+#: unless that is given.
+GCS_ATTEMPTS = 1
+#: Addresses Ray resolves itself (a running local instance, or a new one), with nothing to probe.
+UNPROBED = frozenset({"auto", "local"})
 
 
 class RayEngineError(Exception):
@@ -79,10 +90,56 @@ class Predictor:
         return {"source": list(batch["source"]), "error": errors, "focal": focals}
 
 
+def host_port(address: str) -> tuple[str, int] | None:
+    """(host, port) of a `HOST:PORT`, `[IPv6]:PORT` or `ray://HOST:PORT` address; None for `auto`, `local`
+    or anything else without a numeric port (Ray reports those itself)."""
+    if address in UNPROBED:
+        return None
+    bare = address.removeprefix("ray://").rstrip("/")
+    host, sep, port = bare.rpartition(":")
+    if not sep or not host or not port.isdigit():
+        return None
+    return host.removeprefix("[").removesuffix("]"), int(port)
+
+
+def probe(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
+    """Raise RayEngineError naming `address` unless a TCP connection to its host:port opens within
+    `timeout_s`; addresses without one (`auto`, `local`) pass unchecked."""
+    target = host_port(address)
+    if target is None:
+        return
+    try:
+        with socket.create_connection(target, timeout=timeout_s):
+            pass
+    except OSError as exc:
+        reason = "timed out" if isinstance(exc, TimeoutError) else (exc.strerror or str(exc))
+        raise RayEngineError(f"cannot reach the Ray cluster at {address}: {reason}") from exc
+
+
+def reach(address: str | None) -> None:
+    """Ray importable and the cluster `address` (or RAY_ADDRESS) listening, else RayEngineError: the checks
+    worth making before anything slow (loading the model, `ray.init`)."""
+    import_ray()
+    target = _named(address)
+    if target:
+        probe(target)
+
+
+def _named(address: str | None) -> str | None:
+    """The address `ray.init(address)` joins: RAY_ADDRESS where `address` is None or `auto`, as Ray does."""
+    if address in (None, "auto") and os.environ.get("RAY_ADDRESS"):
+        return os.environ["RAY_ADDRESS"]
+    return address
+
+
 def _init(ray: ModuleType, address: str | None, actors: int) -> None:
     """Join `address` (or RAY_ADDRESS), or start a local instance with a CPU for each actor."""
     if ray.is_initialized():
         return
+    reach(address)
+    target = _named(address)
+    if target and host_port(target) is not None:
+        os.environ.setdefault("RAY_gcs_server_port_wait_time_s", str(GCS_ATTEMPTS))
     quiet: dict[str, Any] = {
         "logging_level": logging.WARNING,
         "include_dashboard": False,

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -71,3 +72,35 @@ def test_without_ray_the_error_names_the_extra(frames: Path, tmp_path: Path, mod
         "mrm-predict: error: --engine ray needs Ray Data: pip install 'ray[data]>=2.9' (or monoresmatch[ray])"
     )
     assert not list((tmp_path / "out").iterdir())
+
+
+def _closed_port() -> int:
+    """A port on 127.0.0.1 that nothing listens on: bound, then closed."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port: int = sock.getsockname()[1]
+    return port
+
+
+@pytest.mark.parametrize("scheme", ["", "ray://"])
+def test_an_unreachable_cluster_fails_at_once_with_one_line(
+    scheme: str, frames: Path, tmp_path: Path, model_path: Path
+) -> None:
+    address = f"{scheme}127.0.0.1:{_closed_port()}"
+    argv = [frames, "--model", model_path, "--output-dir", tmp_path / "out", "--engine", "ray"]
+    done = run_predict(*argv, "--ray-address", address, timeout=60)
+    assert done.returncode == 1
+    (line,) = done.stderr.strip().splitlines()
+    assert line.startswith(f"mrm-predict: error: cannot reach the Ray cluster at {address}: "), line
+    assert not (tmp_path / "out").exists() or not list((tmp_path / "out").iterdir())
+
+
+def test_ray_address_from_the_environment_is_probed_too(
+    frames: Path, tmp_path: Path, model_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    address = f"127.0.0.1:{_closed_port()}"
+    monkeypatch.setenv("RAY_ADDRESS", address)
+    done = run_predict(frames, "--model", model_path, "--output-dir", tmp_path / "out", "--engine", "ray")
+    assert done.returncode == 1
+    (line,) = done.stderr.strip().splitlines()
+    assert line.startswith(f"mrm-predict: error: cannot reach the Ray cluster at {address}: "), line
