@@ -5,18 +5,23 @@ against the RayJob API's field names."""
 
 from __future__ import annotations
 
+import re
 import shlex
 from typing import Any
 
 import kubernetes_validate
 import pytest
+import tomllib
+from packaging.requirements import Requirement
 
 from model.proxy.cli import build_parser as proxy_parser
 from service.offline.predict import build_parser as predict_parser
+from tests.conftest import REPO
 from tests.deploy.test_manifests import K8S, K8S_VERSION, _documents, _validate_fragment, render
 
 BATCH = K8S / "batch"
 RAYJOB = K8S / "ray" / "rayjob.yaml"
+RAY_DOCKERFILE = K8S / "ray" / "Dockerfile"
 INDEX = "$(JOB_COMPLETION_INDEX)"
 #: The fields of KubeRay's ray.io/v1 RayJobSpec, RayClusterSpec, HeadGroupSpec and WorkerGroupSpec.
 RAYJOB_FIELDS = {
@@ -131,3 +136,29 @@ def test_the_rayjob_pod_templates_are_valid_pod_templates_and_its_fields_are_ray
     command, *args = shlex.split(spec["entrypoint"])
     assert command == "mrm-predict" and args[args.index("--engine") + 1] == "ray"
     assert str(_predict_parses(args).output_dir).startswith("/data/")
+
+
+def test_the_rayjobs_image_is_the_one_docs_and_its_dockerfile_build() -> None:
+    (rayjob,) = _documents(RAYJOB)
+    cluster = rayjob["spec"]["rayClusterSpec"]
+    groups = [cluster["headGroupSpec"], *cluster["workerGroupSpecs"]]
+    (image,) = {c["image"] for group in groups for c in group["template"]["spec"]["containers"]}
+    build = f"docker build -f deploy/kubernetes/ray/Dockerfile -t {image} ."
+    docs = (REPO / "docs" / "batch.md").read_text()
+    assert re.findall(r"docker build -f deploy/kubernetes/ray/Dockerfile -t \S+ \.", docs) == [build]
+    dockerfile = RAY_DOCKERFILE.read_text()
+    assert f"#   {build}\n" in dockerfile
+    # its base is the served image, built from the repository root as the docs say
+    base = re.search(r"^ARG BASE=(\S+)\nFROM \$\{BASE\}$", dockerfile, re.M).group(1)  # type: ignore[union-attr]
+    assert base.startswith("monoresmatch-serve:") and f"docker build -t {base} ." in docs
+    # Ray as the `ray` extra allows, at the RayJob's rayVersion, and nothing else installed
+    version = re.search(r"^ARG RAY_VERSION=(\S+)$", dockerfile, re.M).group(1)  # type: ignore[union-attr]
+    assert version == cluster["rayVersion"]
+    extras = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    (requirement,) = map(Requirement, extras["ray"])
+    assert requirement.name == "ray" and requirement.specifier.contains(version)
+    (install,) = [line for line in dockerfile.splitlines() if line.startswith("RUN ")]
+    assert (
+        install
+        == f'RUN python -m pip install "ray[{",".join(sorted(requirement.extras))}]==${{RAY_VERSION}}"'
+    )

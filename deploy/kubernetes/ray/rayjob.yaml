@@ -2,6 +2,8 @@
 # it (docs/batch.md). Needs the KubeRay operator (its RayJob CRD, ray.io/v1). The image is the served image
 # with Ray added (mrm-predict's Ray engine; same Ray version as `rayVersion`): head and workers must run the
 # same Ray and Python. Every pod mounts the data claim of deploy/kubernetes/batch/pvc.yaml on /data.
+#   docker build -t monoresmatch-serve:0.1.0 .                                   # from the repository root
+#   docker build -f deploy/kubernetes/ray/Dockerfile -t monoresmatch-ray:0.1.0 .
 #   kubectl apply -f deploy/kubernetes/batch/pvc.yaml -f deploy/kubernetes/ray/rayjob.yaml
 #   kubectl logs -f job/monoresmatch-predict-ray      # the submitter: the entrypoint's output
 apiVersion: ray.io/v1
