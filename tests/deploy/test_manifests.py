@@ -134,8 +134,11 @@ def test_env_ports_probes_and_resources_follow_the_settings(
     pod = base["Deployment"]["spec"]["template"]["spec"]
     (container,) = pod["containers"]
     settings = _settings_from(_env(container), monkeypatch)
-    (port,) = container["ports"]
+    port, grpc = container["ports"]
     assert port["containerPort"] == settings.port and settings.host == "0.0.0.0"
+    assert (
+        (grpc["name"], grpc["containerPort"]) == ("grpc", settings.grpc_port) == ("grpc", _image_grpc_port())
+    )
     for probe, path in (
         ("livenessProbe", "/healthz"),
         ("readinessProbe", "/readyz"),
@@ -153,6 +156,15 @@ def test_env_ports_probes_and_resources_follow_the_settings(
     assert PurePosixPath(settings.model_path) == PurePosixPath(Settings().model_path)  # the image's copy
 
 
+def _image_grpc_port() -> int:
+    """The image's own MRM_GRPC_PORT (its ENV line in the Dockerfile), which it also EXPOSEs."""
+    dockerfile = (REPO / "Dockerfile").read_text()
+    port = int(re.search(r"^\s*MRM_GRPC_PORT=(\d+)", dockerfile, re.M).group(1))  # type: ignore[union-attr]
+    exposed = re.search(r"^EXPOSE (.+)$", dockerfile, re.M).group(1).split()  # type: ignore[union-attr]
+    assert str(port) in exposed
+    return port
+
+
 def _mebibytes(quantity: str) -> float:
     number, unit = re.fullmatch(r"([0-9.]+)(Mi|Gi)", quantity).groups()  # type: ignore[union-attr]
     return float(number) * (1024 if unit == "Gi" else 1)
@@ -165,6 +177,8 @@ def test_service_hpa_and_pdb_select_the_deployments_pods(base: dict[str, dict[st
     service = base["Service"]["spec"]
     assert service["selector"].items() <= labels.items()
     assert [p["targetPort"] for p in service["ports"]] == [p["name"] for p in container["ports"]]
+    grpc = next(p for p in service["ports"] if p["targetPort"] == "grpc")
+    assert grpc["appProtocol"] == "kubernetes.io/h2c"  # HTTP/2 cleartext: what gRPC without TLS speaks
     assert base["PodDisruptionBudget"]["spec"]["selector"]["matchLabels"].items() <= labels.items()
     hpa = base["HorizontalPodAutoscaler"]["spec"]
     assert hpa["scaleTargetRef"] == {"apiVersion": "apps/v1", "kind": "Deployment", "name": "monoresmatch"}

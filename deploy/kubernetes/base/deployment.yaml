@@ -55,11 +55,16 @@ spec:
             - name: http
               containerPort: 8000
               protocol: TCP
+            - name: grpc
+              containerPort: 8081
+              protocol: TCP
           env:
             - name: MRM_HOST
               value: "0.0.0.0"
             - name: MRM_PORT
               value: "8000"
+            - name: MRM_GRPC_PORT
+              value: "8081"
             - name: MRM_MODEL_PATH
               value: /models/monoresmatch.onnx
             - name: MRM_THREADS
