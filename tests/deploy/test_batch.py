@@ -151,14 +151,13 @@ def test_the_rayjobs_image_is_the_one_docs_and_its_dockerfile_build() -> None:
     # its base is the served image, built from the repository root as the docs say
     base = re.search(r"^ARG BASE=(\S+)\nFROM \$\{BASE\}$", dockerfile, re.M).group(1)  # type: ignore[union-attr]
     assert base.startswith("monoresmatch-serve:") and f"docker build -t {base} ." in docs
-    # Ray as the `ray` extra allows, at the RayJob's rayVersion, and nothing else installed
+    # Ray as the `ray` extra allows, at the RayJob's rayVersion; besides it only wget, KubeRay's pod probe
     version = re.search(r"^ARG RAY_VERSION=(\S+)$", dockerfile, re.M).group(1)  # type: ignore[union-attr]
     assert version == cluster["rayVersion"]
     extras = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["optional-dependencies"]
     (requirement,) = map(Requirement, extras["ray"])
     assert requirement.name == "ray" and requirement.specifier.contains(version)
-    (install,) = [line for line in dockerfile.splitlines() if line.startswith("RUN ")]
-    assert (
-        install
-        == f'RUN python -m pip install "ray[{",".join(sorted(requirement.extras))}]==${{RAY_VERSION}}"'
-    )
+    apt, pip = [line for line in dockerfile.splitlines() if line.startswith("RUN ")]
+    assert re.fullmatch(r"RUN apt-get update && apt-get install -y --no-install-recommends wget && .*", apt)
+    extra = ",".join(sorted(requirement.extras))
+    assert pip == f'RUN python -m pip install "ray[{extra}]==${{RAY_VERSION}}"'
