@@ -34,6 +34,9 @@ if TYPE_CHECKING:
 
 #: Seconds to wait for a TCP connection to a named cluster (and for Ray to reach its GCS): `ray.init` on an
 #: address where nothing listens retries for minutes before it gives up.
+#: Ray's switch (`ray._private.ray_constants.ENABLE_RAY_CLUSTER`) that, set to 0, keeps a single-node instance on
+#: 127.0.0.1; it must be in the environment before Ray is imported, and worker processes inherit it.
+LOOPBACK_ONLY_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 CONNECT_TIMEOUT_S = 5.0
 #: Attempts `ray.init` makes to reach a named cluster's GCS, each bounded by Ray's own RPC timeouts (Ray's
 #: default is 20: minutes where a port answers but is no GCS). Set through Ray's RAY_gcs_server_port_wait_time_s
@@ -118,11 +121,22 @@ def probe(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
 
 def reach(address: str | None) -> None:
     """Ray importable and the cluster `address` (or RAY_ADDRESS) listening, else RayEngineError: the checks
-    worth making before anything slow (loading the model, `ray.init`)."""
+    worth making before anything slow (loading the model, `ray.init`).
+
+    For a local instance (no cluster named) Ray is first told to keep to the loopback
+    (`LOOPBACK_ONLY_ENV`, read when Ray is imported): it would otherwise talk to itself over the node's own
+    address."""
+    if _starts_local(address):
+        os.environ.setdefault(LOOPBACK_ONLY_ENV, "0")
     import_ray()
     target = _named(address)
     if target:
         probe(target)
+
+
+def _starts_local(address: str | None) -> bool:
+    """Whether `ray.init(address)` starts a local instance rather than joining a cluster."""
+    return address == "local" or (address is None and "RAY_ADDRESS" not in os.environ)
 
 
 def _named(address: str | None) -> str | None:
@@ -133,10 +147,9 @@ def _named(address: str | None) -> str | None:
 
 
 def _init(ray: ModuleType, address: str | None, actors: int) -> None:
-    """Join `address` (or RAY_ADDRESS), or start a local instance with a CPU for each actor."""
+    """Join `address` (or RAY_ADDRESS), or start a local instance with a CPU for each actor (after `reach`)."""
     if ray.is_initialized():
         return
-    reach(address)
     target = _named(address)
     if target and host_port(target) is not None:
         os.environ.setdefault("RAY_gcs_server_port_wait_time_s", str(GCS_ATTEMPTS))
@@ -145,7 +158,7 @@ def _init(ray: ModuleType, address: str | None, actors: int) -> None:
         "include_dashboard": False,
         "log_to_driver": False,
     }
-    if address == "local" or (address is None and "RAY_ADDRESS" not in os.environ):
+    if _starts_local(address):
         quiet["num_cpus"] = max(actors, os.cpu_count() or 1)
     try:
         ray.init(address=address, **quiet)
@@ -171,6 +184,7 @@ def run_ray(
     """Process `items` on `actors` Ray actors; returns the (input, reason) of each one that failed, in input
     order, and where the focal of each written map came from. Raises RayEngineError (no Ray, no cluster, a
     model the actors cannot load)."""
+    reach(address)
     ray = import_ray()
     _init(ray, address, actors)
     logging.getLogger("ray.data").setLevel(logging.ERROR)  # its INFO plan and the "progress bars off" note
