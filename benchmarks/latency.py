@@ -1,4 +1,4 @@
-"""`mrm-bench`: latency of an exported monoResMatch graph on this CPU, measured against its bf16 FLOP floor.
+"""`mrm-bench`: latency of an exported monoResMatch graph on this CPU, measured against its FLOP floor.
 
 The same ONNX graph (input `image` uint8 (N, H, W, 3), output `disparity` float32 (N, H, W)) is run on one real
 frame (KITTI 2015 000046_10, 1242x375, shipped as package data in `export/verify_data`, unless `--image`) through every configuration asked for:
@@ -9,6 +9,8 @@ frame (KITTI 2015 000046_10, 1242x375, shipped as package data in `export/verify
 - `openvino-int8`, `openvino-int8-f32`: the NNCF int8 model (`--model-int8`, `mrm-export --quantize int8`: an
   OpenVINO IR in an EPContext node, which runs on OpenVINO only) with what NNCF left float in bf16 (the
   service's hint on AMX) / in f32;
+- `cpu-int8`: the int8 model on onnxruntime's CPU EP (an onnxruntime QDQ export, `mrm-export --quantize int8
+  --int8-backend onnxruntime`, what `auto` makes where the OpenVINO EP cannot run; an NNCF model fails there);
 - `cuda`, `tensorrt`: onnxruntime's CUDA EP, and its TensorRT EP with CUDA behind it (fp32 graph; the
   `serve-gpu` extra's onnxruntime-gpu): "skipped, not available" where this onnxruntime build lacks them;
 
@@ -23,8 +25,10 @@ Each figure: `--warmup` untimed runs (the first one's time is reported, OpenVINO
 `--runs` timed runs; median and p95 (nearest rank) in seconds.
 
 The FLOP floor, measured in the same run: FLOPs of the network pass (torch.utils.flop_counter at the model's net
-size; 2 passes with flip) divided by the rate of a bf16 GEMM on this machine (torch matmul of two n x n bf16
-matrices, median of several runs, for each thread count). Every figure is also given as a ratio to that floor.
+size; 2 passes with flip) divided by the fastest GEMM rate this machine reaches in fp32 or bf16 (torch matmul of
+two n x n matrices of each dtype, median of several runs, for each thread count): on a CPU with native bf16 (AMX,
+AVX512-BF16) both are timed and bf16 wins; elsewhere bf16 is emulated, far slower, and only fp32 is timed. Every
+figure is also given as a ratio to that floor.
 The error of a configuration is mean |d - d_ref| / mean |d_ref| against `cpu-fp32` of the same flip variant at
 the largest thread count ("mean relative"), with the largest |d - d_ref| in px beside it.
 
@@ -73,8 +77,9 @@ from benchmarks.harness import (
 from model.atomic import write_bytes_atomic
 from model.cli_common import CliError, OneLineArgumentParser
 from service.contract import CPU_EP, CUDA_EP, OPENVINO_EP, TENSORRT_EP
-from service.engine.openvino import available_providers
-from service.engine.session import available_cores
+from service.engine.cpu import cpu_flags
+from service.engine.openvino import available_providers, unavailable_reason
+from service.engine.session import BF16_CPU_FLAGS, available_cores
 from service.errors import ModelLoadError
 
 PROG = "mrm-bench"
@@ -86,6 +91,7 @@ ENGINE_CONFIGS: dict[str, tuple[str, str | None, bool]] = {
     "openvino-bf16": (OPENVINO_EP, "bf16", False),
     "openvino-int8": (OPENVINO_EP, "bf16", True),
     "openvino-int8-f32": (OPENVINO_EP, "f32", True),
+    "cpu-int8": (CPU_EP, None, True),
     "cuda": (CUDA_EP, None, False),
     "tensorrt": (TENSORRT_EP, None, False),
 }
@@ -129,7 +135,7 @@ class Result:
 
     @property
     def ratio_to_floor(self) -> float | None:
-        """median / floor: how far from the bf16 FLOP floor of the same work (1.0 = at the floor)."""
+        """median / floor: how far from the FLOP floor of the same work (1.0 = at the floor)."""
         if self.median_s is None or not self.floor_s:
             return None
         return self.median_s / self.floor_s
@@ -144,18 +150,23 @@ class Result:
 
 @dataclass(frozen=True)
 class Floor:
-    """The bf16 GEMM rate per thread count and the FLOPs of one network pass."""
+    """The GEMM rates per dtype (GEMM_DTYPES) and thread count, and the FLOPs of one network pass."""
 
     gflop_per_pass: float
     net_size: tuple[int, int]
     gemm_size: int
-    gemm_tflops: Mapping[int, float]  # threads -> median TFLOP/s
-    gemm_samples_s: Mapping[int, tuple[float, ...]]
+    gemm_tflops: Mapping[str, Mapping[int, float]]  # dtype -> threads -> median TFLOP/s
+    gemm_samples_s: Mapping[str, Mapping[int, tuple[float, ...]]]
+
+    def dtype(self, threads: int) -> str:
+        """The dtype of the fastest GEMM on `threads` threads: the floor's."""
+        return max(self.gemm_tflops, key=lambda dtype: self.gemm_tflops[dtype][threads])
 
     def seconds(self, flip: bool, threads: int) -> float:
-        """2 x GFLOP (flip) or 1 x GFLOP at the bf16 GEMM rate of `threads`."""
+        """2 x GFLOP (flip) or 1 x GFLOP at the fastest GEMM rate of `threads`."""
         passes = 2 if flip else 1
-        return passes * self.gflop_per_pass * 1e9 / (self.gemm_tflops[threads] * 1e12)
+        rate = self.gemm_tflops[self.dtype(threads)][threads]
+        return passes * self.gflop_per_pass * 1e9 / (rate * 1e12)
 
 
 @dataclass(frozen=True)
@@ -169,11 +180,13 @@ class Report:
 
     def to_dict(self) -> dict[str, Any]:
         floor = asdict(self.floor)
+        threads = sorted(next(iter(self.floor.gemm_tflops.values())))
         floor["floor_s"] = {
             f"{'flip' if flip else 'noflip'}-t{t}": self.floor.seconds(flip, t)
-            for t in self.floor.gemm_tflops
+            for t in threads
             for flip in (True, False)
         }
+        floor["floor_dtype"] = {f"t{t}": self.floor.dtype(t) for t in threads}
         return {
             "command": self.command,
             "machine": dict(self.machine),
@@ -203,17 +216,29 @@ def network_gflop(net_size: tuple[int, int]) -> float:
     return counter.get_total_flops() / 1e9
 
 
-def bf16_gemm_rate(threads: int, size: int, runs: int) -> tuple[float, tuple[float, ...]]:
-    """Median TFLOP/s of a (size x size) @ (size x size) bf16 torch matmul on `threads` threads (2 size^3 FLOP
-    each), after two untimed runs; and the seconds of each timed run."""
+#: The GEMM dtypes the floor may be timed in.
+GEMM_DTYPES = ("fp32", "bf16")
+
+
+def floor_dtypes(flags: frozenset[str]) -> tuple[str, ...]:
+    """The GEMM dtypes to time on a CPU with `flags`: bf16 only where it is native
+    (`service.engine.session.BF16_CPU_FLAGS`): emulated it is far slower than fp32 (a 4096 GEMM takes minutes),
+    so it cannot be the fastest."""
+    return GEMM_DTYPES if any(flag in flags for flag in BF16_CPU_FLAGS) else ("fp32",)
+
+
+def gemm_rate(dtype: str, threads: int, size: int, runs: int) -> tuple[float, tuple[float, ...]]:
+    """Median TFLOP/s of a (size x size) @ (size x size) torch matmul in `dtype` (GEMM_DTYPES) on `threads`
+    threads (2 size^3 FLOP each), after two untimed runs; and the seconds of each timed run."""
     import torch
 
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
         generator = torch.Generator().manual_seed(0)
-        a = torch.randn(size, size, generator=generator).to(torch.bfloat16)
-        b = torch.randn(size, size, generator=generator).to(torch.bfloat16)
+        torch_dtype = {"fp32": torch.float32, "bf16": torch.bfloat16}[dtype]
+        a = torch.randn(size, size, generator=generator).to(torch_dtype)
+        b = torch.randn(size, size, generator=generator).to(torch_dtype)
         for _ in range(2):
             torch.matmul(a, b)
         samples = []
@@ -228,10 +253,12 @@ def bf16_gemm_rate(threads: int, size: int, runs: int) -> tuple[float, tuple[flo
 
 
 def measure_floor(net_size: tuple[int, int], threads: Sequence[int], gemm_size: int, gemm_runs: int) -> Floor:
-    rates: dict[int, float] = {}
-    samples: dict[int, tuple[float, ...]] = {}
-    for t in sorted(set(threads)):
-        rates[t], samples[t] = bf16_gemm_rate(t, gemm_size, gemm_runs)
+    dtypes = floor_dtypes(cpu_flags())
+    rates: dict[str, dict[int, float]] = {dtype: {} for dtype in dtypes}
+    samples: dict[str, dict[int, tuple[float, ...]]] = {dtype: {} for dtype in dtypes}
+    for dtype in dtypes:
+        for t in sorted(set(threads)):
+            rates[dtype][t], samples[dtype][t] = gemm_rate(dtype, t, gemm_size, gemm_runs)
     return Floor(network_gflop(net_size), net_size, gemm_size, rates, samples)
 
 
@@ -438,6 +465,21 @@ def skipped(name: str, threads: int, flip: bool, reason: str) -> Result:
     return Result(name, provider, precision, threads, flip, "-", error=reason, status="skipped")
 
 
+def is_openvino_ir(model: Path) -> bool:
+    """Whether `model` is an EPContext wrapper of an OpenVINO IR (an NNCF int8 export), which the CPU EP
+    cannot run."""
+    import onnx
+
+    graph = onnx.load(str(model), load_external_data=False).graph
+    return any(node.op_type == "EPContext" for node in graph.node)
+
+
+def unavailable(provider: str) -> str:
+    """The skip reason of a configuration whose `provider` onnxruntime lacks here (for OpenVINO: why)."""
+    why = unavailable_reason() if provider == OPENVINO_EP else None
+    return f"{provider} not available" + (f": {why}" if why else "")
+
+
 def run_bench(plan: Plan, command: str) -> Report:
     """Measure the floor, then every (config, threads, flip) of `plan` for which a model was given."""
     from tqdm import tqdm
@@ -476,9 +518,11 @@ def run_bench(plan: Plan, command: str) -> Report:
         provider, _, needs_int8 = ENGINE_CONFIGS[name]
         model = plan.models.get(("int8" if flip else "int8-noflip") if needs_int8 else key)
         if provider not in available:
-            results.append(skipped(name, threads, flip, f"{provider} not available"))
+            results.append(skipped(name, threads, flip, unavailable(provider)))
         elif model is None:
             results.append(skipped(name, threads, flip, "no int8 model given"))
+        elif provider == CPU_EP and needs_int8 and is_openvino_ir(model):
+            results.append(skipped(name, threads, flip, "an NNCF int8 model runs on OpenVINO only"))
         else:
             result, _ = run_engine(
                 name, model, flip, threads, image, references[flip], floor, plan.warmup, plan.runs
@@ -511,7 +555,7 @@ def _fmt(value: float | None, spec: str) -> str:
 
 
 def format_table(report: Report) -> str:
-    """The report as a plain-text table (seconds; ratio = median / bf16 FLOP floor of the same work)."""
+    """The report as a plain-text table (seconds; ratio = median / FLOP floor of the same work)."""
     floor = report.floor
     m = report.machine
     lines = [
@@ -521,10 +565,11 @@ def format_table(report: Report) -> str:
         f"network: {floor.gflop_per_pass:.2f} GFLOP per pass at {floor.net_size[0]}x{floor.net_size[1]} "
         "(torch.utils.flop_counter; x2 with flip)",
     ]
-    for t, rate in sorted(floor.gemm_tflops.items()):
+    for t in sorted(next(iter(floor.gemm_tflops.values()))):
+        rates = ", ".join(f"{dtype} {floor.gemm_tflops[dtype][t]:.3f}" for dtype in floor.gemm_tflops)
         lines.append(
-            f"bf16 GEMM {floor.gemm_size}x{floor.gemm_size}, {t} thread(s): {rate:.3f} TFLOP/s (median) -> "
-            f"floor {floor.seconds(True, t):.3f} s flip, {floor.seconds(False, t):.3f} s single pass"
+            f"GEMM {floor.gemm_size}x{floor.gemm_size}, {t} thread(s): {rates} TFLOP/s (median) -> floor at "
+            f"{floor.dtype(t)}: {floor.seconds(True, t):.3f} s flip, {floor.seconds(False, t):.3f} s single pass"
         )
     header = (
         f"{'config':<19}{'thr':>4}{'flip':>5}{'load s':>8}{'first s':>9}{'p50 s':>8}{'p95 s':>8}"
@@ -584,7 +629,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = OneLineArgumentParser(
         prog=PROG,
         description="Latency of an exported monoResMatch graph per onnxruntime configuration and over HTTP, "
-        "against the bf16 FLOP floor measured in the same run.",
+        "against the FLOP floor (fastest fp32 or bf16 GEMM) measured in the same run.",
     )
     parser.add_argument("--model", type=Path, help="flip-averaging ONNX model (mrm-export default)")
     parser.add_argument("--model-noflip", type=Path, help="single-pass ONNX model (mrm-export --no-flip)")
@@ -622,7 +667,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--runs", type=_positive_int, default=5, help="timed runs per configuration (5)")
     parser.add_argument("--warmup", type=_positive_int, default=1, help="untimed runs first (1)")
     parser.add_argument(
-        "--gemm-size", type=_positive_int, default=4096, help="n of the bf16 n x n GEMM (4096)"
+        "--gemm-size", type=_positive_int, default=4096, help="n of the n x n GEMMs of the floor (4096)"
     )
     parser.add_argument("--gemm-runs", type=_positive_int, default=5, help="timed GEMM runs (5)")
     parser.add_argument(

@@ -2,8 +2,9 @@
 
     mrm-export --checkpoint CKPT --output model.onnx [--net-size 384x1280] [--no-flip] [--opset 17]
     mrm-export --random-init [--seed 0] --output model.onnx ...      (untrained: smoke tests and demos)
-    ... --quantize int8 [--calibration-dir DIR] [--max-int8-error 0.01]
-                                  (int8 NNCF model at --output, its OpenVINO IR beside it: .xml + .bin)
+    ... --quantize int8 [--calibration-dir DIR] [--max-int8-error 0.01] [--int8-backend auto]
+                                  (int8 NNCF model at --output, its OpenVINO IR beside it: .xml + .bin;
+                                   where the OpenVINO EP cannot run, onnxruntime's QDQ model: one file)
 
 Every export is verified (onnx.checker; the service's contract; onnxruntime vs PyTorch on real images); on a
 mismatch the figures are printed, nothing is written and the exit status is 1. Bad arguments exit 2, other
@@ -103,6 +104,13 @@ def build_parser() -> OneLineArgumentParser:
         help="NNCF overflow_fix (7-bit weights, for CPUs without VNNI) on every layer, the first, none; "
         "auto (default): first_layer where this CPU has VNNI or AMX, else enable",
     )
+    parser.add_argument(
+        "--int8-backend",
+        choices=["auto", "nncf", "onnxruntime"],
+        default=None,
+        help="who quantizes: nncf (an OpenVINO IR; needs the OpenVINO EP, i.e. an Intel CPU) or onnxruntime "
+        "(QDQ, one file for the CPU EP); auto (default): nncf where the OpenVINO EP runs, else onnxruntime",
+    )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return parser
 
@@ -118,6 +126,10 @@ def _run(args: argparse.Namespace) -> int:
         )
     output: Path = args.output
     try:
+        if args.quantize:  # before any work: NNCF where the OpenVINO EP cannot run fails here
+            from export.quantize import resolve_backend
+
+            args.int8_backend = resolve_backend(args.int8_backend or "auto")
         verify_images = images_in(args.verify_images) if args.verify_images is not None else None
         with tempfile.TemporaryDirectory(prefix=".mrm-export-", dir=_parent(output)) as work:
             fp32_path = Path(work) / "fp32.onnx" if args.quantize else output
@@ -151,13 +163,19 @@ def _quantize(args: argparse.Namespace, fp32_path: Path, verify_images: list[Pat
     """int8 of the verified fp32 export at `fp32_path` into --output (evaluated on the verification images),
     its report to stdout."""
     from export.onnx_export import images_in
-    from export.quantize import DEFAULT_OVERFLOW_FIX, MAX_REL_ERROR, format_report, quantize_model
+    from export.quantize import DEFAULT_OVERFLOW_FIX, MAX_REL_ERROR, format_report, quantize_int8
 
     calibration = images_in(args.calibration_dir) if args.calibration_dir else None
     limit = MAX_REL_ERROR if args.max_int8_error is None else args.max_int8_error
     fix = args.int8_overflow_fix or DEFAULT_OVERFLOW_FIX
-    report = quantize_model(
-        fp32_path, args.output, calibration, verify_images, max_rel_error=limit, overflow_fix=fix
+    report = quantize_int8(
+        fp32_path,
+        args.output,
+        calibration,
+        verify_images,
+        max_rel_error=limit,
+        overflow_fix=fix,
+        backend=args.int8_backend,
     )
     sys.stdout.write(format_report(report) + "\n")
 
@@ -173,10 +191,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.seed is not None and not args.random_init:
         parser.error("--seed only applies to --random-init")
-    int8_only = (args.calibration_dir, args.max_int8_error, args.int8_overflow_fix)
+    int8_only = (args.calibration_dir, args.max_int8_error, args.int8_overflow_fix, args.int8_backend)
     if not args.quantize and any(value is not None for value in int8_only):
         parser.error(
-            "--calibration-dir, --max-int8-error and --int8-overflow-fix only apply to --quantize int8"
+            "--calibration-dir, --max-int8-error, --int8-overflow-fix and --int8-backend only apply to "
+            "--quantize int8"
         )
     if args.max_int8_error is not None and not args.max_int8_error >= 0:
         parser.error(f"--max-int8-error must be a fraction >= 0 (got {args.max_int8_error})")

@@ -50,7 +50,7 @@ from service.contract import (
     OPENVINO_EP,
     OUTPUT_NAME,
 )
-from service.engine.cpu import EXACT_INT8_CLASSES, cpu_class, cpu_flags
+from service.engine.cpu import EXACT_INT8_CLASSES, OVERFLOW_FIX_ALL, cpu_class, cpu_flags
 
 log = logging.getLogger(__name__)
 
@@ -89,6 +89,8 @@ class QuantizationReport:
     overflow_fix: str
     p99_rel_error: float
     max_abs_error_px: float
+    #: who quantized: `nncf` (this module) or `onnxruntime` (`export.quantize_qdq`)
+    backend: str = "nncf"
 
 
 def ir_paths(output: Path) -> tuple[Path, Path]:
@@ -176,7 +178,7 @@ def int8_metadata(report: QuantizationReport) -> dict[str, str]:
     }
 
 
-def _run_all(model: Path, images: Sequence[Path], provider: str) -> list[np.ndarray]:
+def run_all(model: Path, images: Sequence[Path], provider: str) -> list[np.ndarray]:
     """The disparity of each image through `model` on `provider` (OpenVINO: the service's precision hint)."""
     session = make_session(model, provider, "auto")
     short = provider.replace("ExecutionProvider", "")
@@ -206,14 +208,14 @@ def _write_int8(fp32_model: Path, target: Path, calibration_images: Sequence[Pat
 def _errors(fp32_model: Path, int8_model: Path, images: Sequence[Path]) -> tuple[list[np.ndarray], float]:
     """(per-pixel relative errors of each image, max |diff| px) of the int8 model on OpenVINO against fp32 on
     the CPU EP."""
-    fp32_px = _run_all(fp32_model, images, CPU_EP)  # one session at a time: each holds GBs at 384x1280
-    int8_px = _run_all(int8_model, images, OPENVINO_EP)
+    fp32_px = run_all(fp32_model, images, CPU_EP)  # one session at a time: each holds GBs at 384x1280
+    int8_px = run_all(int8_model, images, OPENVINO_EP)
     pairs = list(zip(fp32_px, int8_px, strict=True))
     rel = [relative_errors(ref, got) for ref, got in pairs]
     return rel, max(float(np.abs(got.astype(np.float64) - ref).max()) for ref, got in pairs)
 
 
-def _check_error(mean_rel_error: float, max_rel_error: float, images: int) -> None:
+def check_error(mean_rel_error: float, max_rel_error: float, images: int) -> None:
     """ExportError when the mean relative error is above the limit."""
     if not mean_rel_error <= max_rel_error:
         raise ExportError(
@@ -226,6 +228,60 @@ def _move_into_place(work: Path, output: Path) -> None:
     """Rename the IR, then the wrapper, from `work` to `output`'s folder (same file system)."""
     for path in (*ir_paths(output), output):
         os.replace(work / path.name, path)
+
+
+#: `--int8-backend`: NNCF (an OpenVINO IR, this module), onnxruntime's QDQ (`export.quantize_qdq`), or `auto`.
+INT8_BACKENDS = ("auto", "nncf", "onnxruntime")
+
+
+def resolve_backend(backend: str) -> str:
+    """`backend` with `auto` resolved: `nncf` where the OpenVINO EP runs (the faster int8 there), else
+    `onnxruntime` (its model runs on the CPU EP). ExportError (one line, before any work) for `nncf` where the
+    OpenVINO EP cannot run: its model could be neither measured nor served here (an AMD CPU, say)."""
+    from service.engine.openvino import unavailable_reason
+
+    if backend not in INT8_BACKENDS:
+        raise ExportError(f"the int8 backend must be one of {', '.join(INT8_BACKENDS)} (got {backend!r})")
+    why = unavailable_reason()
+    if backend == "auto":
+        return "nncf" if why is None else "onnxruntime"
+    if backend == "nncf" and why is not None:
+        raise ExportError(
+            f"int8 with NNCF needs the OpenVINO EP to measure and serve the model, but {why}: use "
+            "--int8-backend onnxruntime (or auto)"
+        )
+    return backend
+
+
+def quantize_int8(
+    fp32_model: Path,
+    output: Path,
+    calibration_images: Sequence[Path] | None = None,
+    evaluation_images: Sequence[Path] | None = None,
+    *,
+    max_rel_error: float = MAX_REL_ERROR,
+    overflow_fix: str = DEFAULT_OVERFLOW_FIX,
+    backend: str = "auto",
+) -> QuantizationReport:
+    """The int8 model of `fp32_model` by `backend` (`resolve_backend`): `quantize_model` (NNCF, `overflow_fix`)
+    or `export.quantize_qdq.quantize_qdq` (always 7-bit weights); the same checks, ExportError (one line,
+    nothing written) on failure."""
+    if resolve_backend(backend) == "nncf":
+        return quantize_model(
+            fp32_model,
+            output,
+            calibration_images,
+            evaluation_images,
+            max_rel_error=max_rel_error,
+            overflow_fix=overflow_fix,
+        )
+    if overflow_fix not in (AUTO_OVERFLOW_FIX, OVERFLOW_FIX_ALL):
+        raise ExportError(f"onnxruntime's int8 always has 7-bit weights (overflow_fix {OVERFLOW_FIX_ALL})")
+    from export.quantize_qdq import quantize_qdq
+
+    return quantize_qdq(
+        fp32_model, output, calibration_images, evaluation_images, max_rel_error=max_rel_error
+    )
 
 
 def quantize_model(
@@ -243,11 +299,13 @@ def quantize_model(
     the packaged verification frame (`export.onnx_export.packaged_verify_frame`), which is not one of them.
     `overflow_fix` is NNCF's (OVERFLOW_FIXES, or `auto`: `resolve_overflow_fix` for this CPU). The wrapper records this machine's CPU class, the errors and how
     it was quantized (`int8_metadata`).
-    Raises `ExportError` (one line; nothing written) when there is nothing to calibrate or evaluate on, when the
+    Raises `ExportError` (one line; nothing written) where the OpenVINO EP cannot run (`resolve_backend`),
+    when there is nothing to calibrate or evaluate on, when the
     wrapper breaks the contract, or when the mean relative error exceeds `max_rel_error`."""
     if overflow_fix not in (*OVERFLOW_FIXES, AUTO_OVERFLOW_FIX):
         choices = ", ".join((*OVERFLOW_FIXES, AUTO_OVERFLOW_FIX))
         raise ExportError(f"overflow_fix must be one of {choices} (got {overflow_fix!r})")
+    resolve_backend("nncf")
     here = cpu_class(cpu_flags())
     overflow_fix = resolve_overflow_fix(overflow_fix, here)
     if calibration_images is None:
@@ -277,7 +335,7 @@ def quantize_model(
                 p99_rel_error=float(np.percentile(rel, 99)),
                 max_abs_error_px=max_abs,
             )
-            _check_error(report.mean_rel_error, max_rel_error, len(evaluation_images))
+            check_error(report.mean_rel_error, max_rel_error, len(evaluation_images))
             _record(Path(fp32_model), tmp, report)
         except ExportError:
             raise
@@ -297,13 +355,23 @@ def _record(fp32_model: Path, wrapper: Path, report: QuantizationReport) -> None
 def format_report(report: QuantizationReport) -> str:
     """The int8 figures as text."""
     xml, binary = ir_paths(report.output)
+    if report.backend == "nncf":
+        made = (
+            f"int8: NNCF placed {report.fake_quantize_nodes} FakeQuantize nodes; calibration "
+            f"{report.calibration_images} images; IR {xml.name} + {binary.name} beside {report.output.name}"
+        )
+    else:
+        made = (
+            f"int8: onnxruntime QDQ, {report.fake_quantize_nodes} QuantizeLinear nodes; calibration "
+            f"{report.calibration_images} images; one file, runs on the CPU EP"
+        )
+    speed = "openvino-int8" if report.backend == "nncf" else "cpu-int8"
     return "\n".join(
         [
-            f"int8: NNCF placed {report.fake_quantize_nodes} FakeQuantize nodes; calibration "
-            f"{report.calibration_images} images; IR {xml.name} + {binary.name} beside {report.output.name}",
+            made,
             f"int8 vs fp32 on {report.evaluation_images} held-out images ({report.cpu_class} CPU, overflow_fix "
             f"{report.overflow_fix}): mean rel error {report.mean_rel_error:.3e} (worst image "
             f"{report.worst_image_rel_error:.3e}), p99 rel error {report.p99_rel_error:.3e}, "
-            f"max |diff| {report.max_abs_error_px:.3e} px (speed: mrm-bench --configs openvino-int8)",
+            f"max |diff| {report.max_abs_error_px:.3e} px (speed: mrm-bench --configs {speed})",
         ]
     )

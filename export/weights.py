@@ -506,12 +506,11 @@ def locate_checkpoint(folder: Path, label: str) -> Path:
 def is_up_to_date(
     onnx_path: Path, checkpoint: Path, sha256: str, net_size: tuple[int, int], flip: bool, int8: bool = False
 ) -> bool:
-    """True when both files exist (and, for `int8`, the IR beside the ONNX) and the ONNX came from the archive
-    `sha256` at this net size, flip and precision."""
-    from export.quantize import ir_paths
+    """True when both files exist (and, for an NNCF int8 model, the IR beside the ONNX) and the ONNX came from
+    the archive `sha256` at this net size, flip and precision."""
+    from export.quantize import QUANTIZATION_TAG, ir_paths
 
-    needed = [onnx_path, checkpoint, *(ir_paths(onnx_path) if int8 else ())]
-    if not all(path.is_file() for path in needed):
+    if not (onnx_path.is_file() and checkpoint.is_file()):
         return False
     import onnx
 
@@ -526,6 +525,10 @@ def is_up_to_date(
         contract.META_FLIP: contract.format_bool(flip),
     }
     quantized = contract.META_QUANTIZATION in props
+    if props.get(contract.META_QUANTIZATION) == QUANTIZATION_TAG and not all(
+        p.is_file() for p in ir_paths(onnx_path)
+    ):
+        return False
     return quantized == int8 and all(props.get(key) == value for key, value in wanted.items())
 
 
@@ -542,7 +545,8 @@ def fetch_model(
     limits: Limits = Limits(),
 ) -> FetchResult:
     """Obtain, unpack, import and export `model` to `output_dir/NAME.onnx` and `output_dir/NAME.pt`; with
-    `int8`, NAME.onnx is the int8 model of `export.quantize` (its IR NAME.xml + NAME.bin beside it).
+    `int8`, NAME.onnx is the int8 model of `export.quantize.quantize_int8` (NNCF: its IR NAME.xml + NAME.bin
+    beside it; onnxruntime QDQ where the OpenVINO EP cannot run: one file).
 
     `limits` bound the download and the unpacked archive. Skips the import and export when both files are up to date (`is_up_to_date`) unless `force`. Raises
     `WeightsError`, `model.checkpoint.CheckpointError` (not a monoResMatch checkpoint: the importer's list of
@@ -581,8 +585,8 @@ def fetch_model(
                 verify_images=verify_images,
                 extra_metadata={META_SOURCE_SHA256: artefact.sha256},
             )
-            if int8:
-                from export.quantize import quantize_model
+            if int8:  # NNCF where the OpenVINO EP runs, onnxruntime's QDQ elsewhere
+                from export.quantize import quantize_int8
 
-                quantize_model(fp32_path, onnx_path, evaluation_images=verify_images)
+                quantize_int8(fp32_path, onnx_path, evaluation_images=verify_images)
     return FetchResult(onnx_path, pt_path, artefact.sha256, artefact.origin, report=report)

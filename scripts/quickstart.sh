@@ -5,7 +5,8 @@
 #   bash scripts/quickstart.sh path/ckpt.pt    # exports that checkpoint to models/monoresmatch.onnx and serves it
 #   bash scripts/quickstart.sh                 # exports an UNTRAINED (random-init) network and serves it
 # `.venv/bin/mrm-weights list` shows the released models (after a --weights run has installed it).
-# Trained weights are exported int8 (NNCF; its OpenVINO IR .xml + .bin lies beside the .onnx), the fastest on
+# Trained weights are exported int8 (NNCF on Intel CPUs: its OpenVINO IR .xml + .bin lies beside the .onnx;
+# onnxruntime's QDQ, one file, on AMD CPUs, where the OpenVINO EP does not run), the fastest on
 # CPU, when the export measures it within 1 % of fp32, else as fp32 (said on stderr); MRM_EXPORT_PRECISION=fp32
 # skips int8. The untrained network is exported fp32: its ~0.01 px disparities miss the 1 % bar in int8.
 set -euo pipefail

@@ -127,3 +127,26 @@ def tiny_uncertainty(images_rgb: np.ndarray) -> np.ndarray:
     """The flip graph's `uncertainty` in numpy: (N, H, W, 3) uint8 -> (N, H, W) float32."""
     mean = images_rgb.astype(np.float32).mean(axis=3, dtype=np.float32)
     return (mean * np.float32(UNCERTAINTY_SCALE)).astype(np.float32)
+
+
+def write_int8_wrapper(path: Path) -> Path:
+    """A one-node EPContext model as `mrm-export --quantize int8 --int8-backend nncf` writes it (its IR need not exist: the CPU EP
+    refuses the node before reading it)."""
+    fp32 = tiny_model((128, 256), True)
+    node = helper.make_node(
+        "EPContext",
+        [value.name for value in fp32.graph.input],
+        [value.name for value in fp32.graph.output],
+        domain="com.microsoft",
+        embed_mode=0,
+        ep_cache_context="m.xml",
+        source=contract.OPENVINO_EP,
+    )
+    graph = helper.make_graph([node], "int8", list(fp32.graph.input), list(fp32.graph.output))
+    opsets = [*fp32.opset_import, helper.make_opsetid("com.microsoft", 1)]
+    model = helper.make_model(graph, opset_imports=opsets, ir_version=fp32.ir_version)
+    for prop in fp32.metadata_props:
+        model.metadata_props.add(key=prop.key, value=prop.value)
+    model.metadata_props.add(key=contract.META_QUANTIZATION, value="int8")
+    onnx.save(model, str(path))
+    return path

@@ -39,16 +39,26 @@ def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> frozenset[str]:
     return frozenset()
 
 
-def cpu_model_name(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
-    """`model name` of /proc/cpuinfo ("unknown CPU" where absent)."""
+def _cpuinfo_field(name: str, cpuinfo: Path, missing: str) -> str:
+    """The first `name : value` of /proc/cpuinfo (`missing` where absent)."""
     try:
         text = cpuinfo.read_text()
     except OSError:
-        return "unknown CPU"
+        return missing
     for line in text.splitlines():
-        if line.startswith("model name"):
+        if line.startswith(name):
             return line.partition(":")[2].strip()
-    return "unknown CPU"
+    return missing
+
+
+def cpu_model_name(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
+    """`model name` of /proc/cpuinfo ("unknown CPU" where absent)."""
+    return _cpuinfo_field("model name", cpuinfo, "unknown CPU")
+
+
+def cpu_vendor(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
+    """`vendor_id` of /proc/cpuinfo: `GenuineIntel`, `AuthenticAMD`, ... ("unknown" where absent)."""
+    return _cpuinfo_field("vendor_id", cpuinfo, "unknown")
 
 
 def cpu_class(flags: frozenset[str]) -> str:

@@ -10,6 +10,10 @@ Why the plugin and not the onnxruntime-openvino build: it carries a newer OpenVI
 reads OpenVINO IR, so the int8 model NNCF writes (an IR wrapped in an EPContext node, `export.quantize`) runs
 through onnxruntime; and it is mainline `onnxruntime`, the package users expect.
 
+The plugin claims Intel hardware only (its factory skips a device whose vendor is not Intel's), so on an AMD
+CPU it loads but offers no device: the service then runs fp32 on onnxruntime's CPU EP, and an int8 model, which
+needs OpenVINO, cannot run (`unavailable_reason` says why, in the log and in every error that follows from it).
+
 Batch fixed to 1 (`reshape_input`; H and W stay dynamic): with a dynamic batch OpenVINO picks shape-agnostic
 kernels, markedly slower. The service infers one image per call anyway.
 """
@@ -26,6 +30,7 @@ from typing import Any
 import onnxruntime as ort
 
 from service.contract import INPUT_NAME, OPENVINO_EP
+from service.engine.cpu import cpu_model_name, cpu_vendor
 
 log = logging.getLogger(__name__)
 
@@ -33,6 +38,8 @@ log = logging.getLogger(__name__)
 MAX_SIDE = 65535
 #: The plugin's `ep_metadata["ov_device"]` of the CPU.
 CPU_DEVICE = "CPU"
+#: /proc/cpuinfo `vendor_id` of the only CPUs the plugin offers a device for.
+INTEL_VENDOR = "GenuineIntel"
 
 
 @functools.cache
@@ -48,11 +55,34 @@ def plugin_devices() -> tuple[Any, ...]:
     except Exception as exc:  # onnxruntime raises its own types for a library it cannot load
         log.warning("the OpenVINO EP plugin did not load: %s", " ".join(str(exc).split()))
         return ()
-    return tuple(
+    devices = tuple(
         device
         for device in ort.get_ep_devices()
         if device.ep_name == OPENVINO_EP and device.ep_metadata.get("ov_device") == CPU_DEVICE
     )
+    if not devices:
+        log.warning("%s: running on onnxruntime's CPU EP", _no_device_reason())
+    return devices
+
+
+def unavailable_reason() -> str | None:
+    """Why the OpenVINO EP cannot run here, in one sentence; None where it can."""
+    try:
+        import onnxruntime_ep_openvino  # noqa: F401
+    except ImportError:
+        return "the OpenVINO EP plugin (pip package onnxruntime-ep-openvino) is not installed"
+    return None if plugin_devices() else _no_device_reason()
+
+
+def _no_device_reason() -> str:
+    """Why the plugin, loaded, offers no CPU device."""
+    vendor = cpu_vendor()
+    if vendor != INTEL_VENDOR:
+        return (
+            f"the OpenVINO EP plugin offers no device on this CPU ({cpu_model_name()}, vendor {vendor}): it "
+            "runs on Intel CPUs only"
+        )
+    return "the OpenVINO EP plugin offers no CPU device (its load warning above says why)"
 
 
 def available_providers() -> list[str]:
@@ -94,5 +124,5 @@ def add_openvino(options: ort.SessionOptions, plugin_options: Mapping[str, str])
     RuntimeError (one line) when the plugin is not installed or did not load."""
     devices = plugin_devices()
     if not devices:
-        raise RuntimeError("the OpenVINO EP plugin (pip package onnxruntime-ep-openvino) is not available")
+        raise RuntimeError(unavailable_reason() or "the OpenVINO EP plugin is not available")
     options.add_provider_for_devices(list(devices), dict(plugin_options))

@@ -40,7 +40,7 @@ from service.contract import (
     tensor_specs,
 )
 from service.engine.cpu import Int8Check, cpu_flags, model_int8_check
-from service.engine.openvino import add_openvino, available_providers, provider_options
+from service.engine.openvino import add_openvino, available_providers, provider_options, unavailable_reason
 from service.errors import ModelLoadError
 from service.settings import Precision, Provider
 
@@ -208,7 +208,8 @@ def _candidates(provider: Provider) -> list[str]:
         )
         return [CPU_EP]
     if name not in available:
-        raise ModelLoadError(f"provider {provider!r} requested but onnxruntime offers only {available}")
+        why = f" ({unavailable_reason()})" if name == OPENVINO_EP else ""
+        raise ModelLoadError(f"provider {provider!r} requested but onnxruntime offers only {available}{why}")
     return [name]
 
 
@@ -361,6 +362,11 @@ def load_session(path: Path, config: SessionConfig, warmup_runs: int = 0) -> Dep
                 depth_session.info.model_id,
             )
         return depth_session
+    why = unavailable_reason()
+    if why is not None and any("EPContext" in failure for failure in failures):  # an int8 model
+        needs = f"an int8 model (OpenVINO IR) runs on the OpenVINO EP only, and {why}: serve the fp32 export"
+        failures.append(needs)
+        short_failures.append(needs)
     raise ModelLoadError(
         f"onnxruntime could not load {path}: {'; '.join(failures)}",
         f"onnxruntime could not load {path.name}: {'; '.join(short_failures)} (details in the server log)",

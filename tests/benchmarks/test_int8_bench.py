@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from benchmarks import int8 as bench
+from tests.openvino_ep import requires_openvino
 from tests.tiny_onnx import write_tiny_model
 
 
@@ -19,6 +20,7 @@ def model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return write_tiny_model(tmp_path_factory.mktemp("int8bench") / "tiny.onnx", (64, 128), flip=True)
 
 
+@requires_openvino
 def test_rows_ratio_and_errors_come_from_the_measurements(model: Path, tmp_path: Path, capsys) -> None:
     out = tmp_path / "rows.json"
     argv = ["--model", str(model), "--model-int8", str(model), "--runs", "3", "--warmup", "1"]

@@ -7,11 +7,15 @@ import json
 import statistics
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from benchmarks import int8_isa, interleaved
+from benchmarks.harness import DEFAULT_FRAME, read_frame
+from service.contract import CPU_EP
 from tests.conftest import KITTI_LEFT
-from tests.tiny_onnx import write_tiny_model
+from tests.openvino_ep import SERVED_PROVIDER, requires_openvino
+from tests.tiny_onnx import tiny_disparity, write_tiny_model
 
 
 @pytest.fixture(scope="module")
@@ -27,10 +31,25 @@ def test_interleaved_rows_and_ratios_come_from_the_samples(model: Path, tmp_path
     assert len(rows) == 2 and rows[0]["ratio_to_first"] == 1.0
     for row in rows:
         assert len(row["samples_s"]) == 3 and row["median_s"] == statistics.median(row["samples_s"])
+        assert row["provider"] == SERVED_PROVIDER and row["rel_err_to_first"] == 0.0  # the same model twice
     assert rows[1]["ratio_to_first"] == pytest.approx(rows[1]["median_s"] / rows[0]["median_s"])
     assert "3 interleaved rounds" in capsys.readouterr().out
 
 
+def test_interleaved_on_the_cpu_provider_against_another_model(model: Path, tmp_path: Path) -> None:
+    steeper = write_tiny_model(tmp_path / "steeper.onnx", (64, 128), flip=True, row_step=0.02)
+    out = tmp_path / "rows.json"
+    argv = ["--models", str(model), str(steeper), "--provider", "cpu", "--runs", "2", "--warmup", "0"]
+    assert interleaved.main([*argv, "--json-out", str(out)]) == 0
+    rows = json.loads(out.read_text())
+    assert [row["provider"] for row in rows] == [CPU_EP, CPU_EP] and rows[0]["rel_err_to_first"] == 0.0
+    image = read_frame(DEFAULT_FRAME)[None]
+    base, other = tiny_disparity(image, row_step=0.01)[0], tiny_disparity(image, row_step=0.02)[0]
+    expected = float(np.abs(other.astype(np.float64) - base).mean() / np.abs(base.astype(np.float64)).mean())
+    assert rows[1]["rel_err_to_first"] == pytest.approx(expected, rel=1e-4)
+
+
+@requires_openvino
 def test_int8_isa_runs_each_cap_in_its_own_process(model: Path, tmp_path: Path, capsys) -> None:
     out = tmp_path / "isa.json"
     argv = ["--model", str(model), "--models-int8", str(model), "--images", str(KITTI_LEFT)]

@@ -6,6 +6,8 @@ disparity = 0.1 * mean over RGB + 1, or + 1.5 with flip, so the two variants dif
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 from pathlib import Path
 
@@ -13,8 +15,11 @@ import numpy as np
 import pytest
 
 from benchmarks import latency as bench
+from service.engine.cpu import cpu_flags
+from service.engine.openvino import unavailable_reason
 from tests.conftest import KITTI_LEFT
-from tests.tiny_onnx import write_tiny_model
+from tests.openvino_ep import OPENVINO_EXPECTED
+from tests.tiny_onnx import write_int8_wrapper, write_tiny_model
 
 NET_SIZE = (64, 128)
 #: torch.utils.flop_counter of the paper's convolutions and deconvolutions at 384x1280 (they scale with the area).
@@ -66,11 +71,12 @@ def test_json_has_every_configuration_threads_and_flip(report: dict) -> None:
     }
     assert set(rows) == expected
     for (config, _, _), row in rows.items():
-        if config == "openvino-int8":
+        if config.startswith("openvino") and not OPENVINO_EXPECTED:
+            assert row["status"] == "skipped" and row["error"].startswith("OpenVINOExecutionProvider not ")
+            assert str(unavailable_reason()) in row["error"] and row["median_s"] is None
+        elif config == "openvino-int8":
             assert row["status"] == "skipped" and row["error"] == "no int8 model given"
             assert row["median_s"] is None and row["ratio_to_floor"] is None
-        elif config.startswith("openvino") and row["status"] == "skipped":
-            assert row["error"] == "OpenVINOExecutionProvider not available"
         else:
             assert row["status"] == "ok", row
             assert len(row["timing"]["samples_s"]) == 2
@@ -85,9 +91,14 @@ def test_derived_figures_come_from_the_measured_numbers(report: dict) -> None:
     correlation = 2 * 32 * 64 * 104 * 16 / 1e9
     expected = GFLOP_384x1280 * (64 * 128) / (384 * 1280) + correlation
     assert floor["gflop_per_pass"] == pytest.approx(expected, rel=1e-9)
-    for threads, samples in floor["gemm_samples_s"].items():
-        rate = 2 * 128**3 / float(np.median(samples)) / 1e12
-        assert floor["gemm_tflops"][threads] == pytest.approx(rate, rel=1e-12)
+    assert tuple(floor["gemm_tflops"]) == bench.floor_dtypes(cpu_flags())
+    for dtype, per_threads in floor["gemm_samples_s"].items():
+        for threads, samples in per_threads.items():
+            rate = 2 * 128**3 / float(np.median(samples)) / 1e12
+            assert floor["gemm_tflops"][dtype][threads] == pytest.approx(rate, rel=1e-12)
+    for threads in ("1", "2"):  # the floor is the faster of the two
+        fastest = max(floor["gemm_tflops"], key=lambda dtype: floor["gemm_tflops"][dtype][threads])
+        assert floor["floor_dtype"][f"t{threads}"] == fastest
     for row in report["results"]:
         if row["status"] != "ok":
             continue
@@ -95,7 +106,7 @@ def test_derived_figures_come_from_the_measured_numbers(report: dict) -> None:
         assert row["median_s"] == pytest.approx(float(np.median(samples)), rel=1e-12)
         assert row["p95_s"] == max(samples)  # nearest rank of 2 samples
         passes = 2 if row["flip"] else 1
-        rate = floor["gemm_tflops"][str(row["threads"])]
+        rate = max(rates[str(row["threads"])] for rates in floor["gemm_tflops"].values())
         assert row["floor_s"] == pytest.approx(
             passes * floor["gflop_per_pass"] * 1e9 / (rate * 1e12), rel=1e-12
         )
@@ -122,7 +133,8 @@ def test_table_lists_the_floor_and_one_line_per_figure(models: dict[str, Path], 
     lines = text.splitlines()
     assert lines[0].startswith("$ mrm-bench --model ")
     assert any(line.startswith("network: 4.06 GFLOP per pass at 64x128") for line in lines)
-    assert sum(line.startswith("bf16 GEMM 128x128") for line in lines) == 2  # 1 and 2 threads
+    dtypes = bench.floor_dtypes(cpu_flags())
+    assert sum(line.startswith("GEMM 128x128") and all(d in line for d in dtypes) for line in lines) == 2
     header = next(i for i, line in enumerate(lines) if line.startswith("config"))
     for column in ("p50 s", "p95 s", "floor s", "p50/flr", "rel err"):
         assert column in lines[header]
@@ -144,7 +156,7 @@ def test_http_path_runs_a_real_server(models: dict[str, Path]) -> None:
         models["flip"],
         KITTI_LEFT.read_bytes(),
         None,
-        bench.Floor(1.0, NET_SIZE, 128, {2: 1.0}, {2: (1.0,)}),
+        bench.Floor(1.0, NET_SIZE, 128, {"fp32": {2: 1.0}}, {"fp32": {2: (1.0,)}}),
         2,
         1,
         2,
@@ -188,3 +200,23 @@ def test_gpu_configurations_report_not_available_without_a_gpu(models: dict[str,
             assert (row["status"], row["error"]) == ("skipped", f"{provider} not available")
             assert row["median_s"] is None
     assert status == (0 if all(r["status"] != "failed" for r in rows.values()) else 1)
+
+
+def test_bf16_is_timed_for_the_floor_only_where_it_is_native() -> None:
+    assert bench.floor_dtypes(frozenset({"avx2", "fma"})) == ("fp32",)
+    assert bench.floor_dtypes(frozenset({"avx512f", "avx512bw"})) == ("fp32",)
+    assert bench.floor_dtypes(frozenset({"avx512_bf16"})) == ("fp32", "bf16")
+    assert bench.floor_dtypes(frozenset({"amx_bf16", "amx_int8"})) == ("fp32", "bf16")
+
+
+def test_the_cpu_provider_skips_an_nncf_int8_model(models: dict[str, Path], tmp_path: Path) -> None:
+    wrapper = write_int8_wrapper(tmp_path / "int8.onnx")
+    assert bench.is_openvino_ir(wrapper) and not bench.is_openvino_ir(models["flip"])
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        argv = ["--model", str(models["flip"]), "--model-int8", str(wrapper), "--configs", "cpu-int8"]
+        assert bench.main([*argv, "--json", *FAST]) == 0
+    rows = json.loads(out.getvalue())["results"]
+    assert [(row["status"], row["error"]) for row in rows] == [
+        ("skipped", "an NNCF int8 model runs on OpenVINO only")
+    ] * 2  # 1 and 2 threads

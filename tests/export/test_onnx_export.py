@@ -24,6 +24,7 @@ from export.onnx_export import KITTI_BASELINE_M, KITTI_FOCAL_RATIO, ExportReport
 from model.checkpoint import load_checkpoint, save_checkpoint
 from model.network import ModelConfig, build_model
 from tests.conftest import KITTI_LEFT
+from tests.openvino_ep import requires_openvino
 
 NET_SIZE = (64, 128)
 HEADS = {f"disp{s}" for s in range(7)} | {"r_res0", "r_res1", "r_res2"}
@@ -186,6 +187,7 @@ def test_odd_sizes_and_batches_keep_their_shapes(session) -> None:
     assert single.shape == (1, 375, 5)
 
 
+@requires_openvino
 def test_openvino_agrees_with_the_cpu_provider(trained_export, session) -> None:
     # the export extra installs the OpenVINO plugin EP on linux x86_64: it must be there
     from service.engine.openvino import available_providers

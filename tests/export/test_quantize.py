@@ -44,6 +44,7 @@ from service.engine.session import SessionConfig, load_session, resolve_precisio
 from service.errors import ModelLoadError
 from tests.conftest import DATA
 from tests.export.test_onnx_export import write_he_checkpoint
+from tests.openvino_ep import requires_openvino
 
 NET_SIZE = (64, 128)
 #: Held out: none of these is a calibration frame (the packaged KITTI object frames).
@@ -85,6 +86,7 @@ def test_packaged_calibration_frames_are_the_kitti_object_frames() -> None:
         assert frame.read_bytes() == (source / f"00000{index}.png").read_bytes()
 
 
+@requires_openvino
 def test_int8_export_is_an_epcontext_wrapper_of_an_nncf_ir(quantized) -> None:
     output, _, printed = quantized
     xml, binary = ir_paths(output)
@@ -110,6 +112,7 @@ def test_int8_export_is_an_epcontext_wrapper_of_an_nncf_ir(quantized) -> None:
     assert "mean rel error" in printed and f"{len(fake_quantize)} FakeQuantize" in printed
 
 
+@requires_openvino
 def test_int8_metadata_records_the_cpu_class_the_errors_and_the_quantization(quantized) -> None:
     output, _, printed = quantized
     meta = {p.key: p.value for p in onnx.load(str(output)).metadata_props}
@@ -137,6 +140,7 @@ def test_an_unknown_overflow_fix_is_refused(tmp_path: Path) -> None:
         quantize_model(tmp_path / "fp32.onnx", tmp_path / "int8.onnx", overflow_fix="always")
 
 
+@requires_openvino
 def test_service_runs_int8_on_openvino_close_to_fp32_pytorch_on_held_out_images(quantized) -> None:
     output, checkpoint, _ = quantized
     graph = DisparityGraph(load_checkpoint(checkpoint), NET_SIZE, True).eval()
@@ -156,6 +160,7 @@ def test_service_runs_int8_on_openvino_close_to_fp32_pytorch_on_held_out_images(
     assert rel.max() > 1e-4  # a different computation, not the fp32 graph
 
 
+@requires_openvino
 def test_the_cpu_provider_refuses_an_int8_model_in_one_line(quantized) -> None:
     output, _, _ = quantized
     with pytest.raises(
@@ -165,6 +170,7 @@ def test_the_cpu_provider_refuses_an_int8_model_in_one_line(quantized) -> None:
     assert "\n" not in str(exc.value) and CPU_EP in str(exc.value)
 
 
+@requires_openvino
 def test_an_error_over_the_limit_writes_nothing(tmp_path: Path, capsys) -> None:
     (tmp_path / "verify").mkdir()
     shutil.copy(HELD_OUT[0], tmp_path / "verify" / "left.png")
@@ -199,3 +205,22 @@ def test_relative_errors_floor_at_one_percent_of_the_maximum() -> None:
     fp32 = np.array([[100.0, 10.0, 0.0]], dtype=np.float32)
     int8 = np.array([[101.0, 10.5, 0.5]], dtype=np.float32)
     np.testing.assert_allclose(relative_errors(fp32, int8), [0.01, 0.05, 0.5])
+
+
+def test_nncf_where_openvino_cannot_run_is_refused_before_any_work(
+    tmp_path: Path, capsys, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import service.engine.openvino as openvino
+
+    reason = "the OpenVINO EP plugin offers no device on this CPU (AMD EPYC, vendor AuthenticAMD)"
+    monkeypatch.setattr(openvino, "unavailable_reason", lambda: reason)
+    output = tmp_path / "out" / "m.onnx"
+    argv = ["--random-init", "--output", str(output), *ARGS, "--quantize", "int8", "--int8-backend", "nncf"]
+    code = main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and err[-1] == (
+        f"mrm-export: error: int8 with NNCF needs the OpenVINO EP to measure and serve the model, but {reason}: "
+        "use --int8-backend onnxruntime (or auto)"
+    )
+    assert not any("[1/4]" in line for line in err)  # the fp32 export never started
+    assert not output.parent.exists() or list(output.parent.iterdir()) == []

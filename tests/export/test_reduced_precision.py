@@ -28,6 +28,7 @@ import pytest
 from benchmarks import latency as bench
 from service.contract import INPUT_NAME, OUTPUT_NAME
 from tests.conftest import DATA, KITTI_LEFT, KITTI_RIGHT
+from tests.openvino_ep import requires_openvino
 
 pytestmark = pytest.mark.slow
 
@@ -92,6 +93,7 @@ def bench_providers() -> list[str]:
     return available_providers()
 
 
+@requires_openvino
 def test_openvino_bf16_matches_fp32(fp32_model: Path, references: list) -> None:
     """The served default on AMX CPUs. Before the integer-column warp (model/layers.py) this crashed: bf16
     column positions cannot hold integers past 256."""
@@ -99,6 +101,7 @@ def test_openvino_bf16_matches_fp32(fp32_model: Path, references: list) -> None:
     assert max(errors) <= BF16_TOLERANCE, f"mean relative errors {errors} > {BF16_TOLERANCE}"
 
 
+@requires_openvino
 def test_openvino_fp32_is_exact_to_rounding(fp32_model: Path, references: list) -> None:
     errors = errors_on(fp32_model, bench.OPENVINO_EP, "f32", references)
     assert max(errors) < 1e-4, errors
@@ -111,6 +114,7 @@ def test_references_are_realistic_disparities(references: list) -> None:
 
 
 @pytest.mark.parametrize("hint", ["bf16", "f32"])
+@requires_openvino
 def test_int8_openvino_matches_fp32(hint: str, int8_model: Path, references: list) -> None:
     """bf16: how the service runs the int8 model on AMX CPUs (precision auto)."""
     errors = errors_on(int8_model, bench.OPENVINO_EP, hint, references)

@@ -21,11 +21,12 @@ import pytest
 from fastapi.testclient import TestClient
 from PIL import Image
 
-from service.engine.session import CPU_EP, OPENVINO_EP, SessionConfig, load_session
+from service.engine.session import CPU_EP, SessionConfig, load_session
 from service.http.app import create_app
 from service.settings import Settings
 from tests.conftest import KITTI_LEFT
 from tests.export.test_onnx_export import write_he_checkpoint
+from tests.openvino_ep import SERVED_PROVIDER
 from tests.service.conftest import start_server, wait_ready
 from tests.service.live import png_bytes
 
@@ -73,10 +74,10 @@ def test_depth_session_reads_the_export_and_matches_plain_onnxruntime(
     assert disp_px.shape == (375, 1242) and disp_px.dtype == np.float32
     np.testing.assert_allclose(disp_px, reference)
     assert float(np.median(reference)) > 1.0  # He-init weights: disparities of several px, not ~0
-    openvino = load_session(exported, SessionConfig(provider="openvino", precision="f32"))
-    assert openvino.provider == OPENVINO_EP
+    served = load_session(exported, SessionConfig(precision="f32"))  # auto: OpenVINO on Intel CPUs
+    assert served.provider == SERVED_PROVIDER
     np.testing.assert_allclose(
-        openvino.predict(kitti_rgb), reference, rtol=0, atol=1e-4 * float(np.abs(reference).max())
+        served.predict(kitti_rgb), reference, rtol=0, atol=1e-4 * float(np.abs(reference).max())
     )
 
 

@@ -41,6 +41,7 @@ from model.checkpoint import read_checkpoint
 from model.tf_import.importer import expected_variables
 from tests.conftest import KITTI_LEFT, REPO
 from tests.model.tf_import.test_importer import DISP_TOL, STEP, TfNetwork
+from tests.openvino_ep import OPENVINO_EXPECTED
 from tests.oracles.postprocess_np import post_process_disparity
 from tests.service.conftest import start_server
 
@@ -391,11 +392,29 @@ def _tf_reference(prefix: Path, rgb: np.ndarray) -> np.ndarray:
     return post_process_disparity(refined)
 
 
-@pytest.mark.slow
 def _props(path: Path) -> dict[str, str]:
     return {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
 
 
+def _check_int8_fetch(capsys, url: str, int8: Path, options: list[str], sha: str) -> None:
+    """`--quantize int8` into `int8`: the IR beside the ONNX where the OpenVINO EP runs (NNCF), one QDQ file
+    elsewhere; the same provenance; up to date only as int8."""
+    quantize = ["--output-dir", str(int8), *options, "--quantize", "int8"]
+    suffixes = (".bin", ".onnx", ".pt", ".xml") if OPENVINO_EXPECTED else (".onnx", ".pt")
+    code, stdout, err = run_fetch(capsys, NAME, "--source", url, *quantize)
+    assert code == 0, err
+    assert files_under(int8) == sorted(f"{NAME}{suffix}" for suffix in suffixes)
+    int8_props = {p.key: p.value for p in onnx.load(str(int8 / f"{NAME}.onnx")).metadata_props}
+    assert int8_props["mrm.source_sha256"] == sha and "int8" in int8_props["mrm.quantization"]
+    code, stdout, err = run_fetch(capsys, NAME, "--source", url, *quantize)
+    assert code == 0 and "up to date" in stdout, err
+    code, stdout, err = run_fetch(capsys, NAME, "--source", url, "--output-dir", str(int8), *options)
+    assert (
+        code == 0 and "up to date" not in stdout and "mrm.quantization" not in _props(int8 / f"{NAME}.onnx")
+    )
+
+
+@pytest.mark.slow
 def test_fetch_from_a_mirror_gives_the_tf_networks_disparity(
     server: FakeServer, cache: Path, tmp_path: Path, full_checkpoint: Path, capsys
 ) -> None:
@@ -435,20 +454,8 @@ def test_fetch_from_a_mirror_gives_the_tf_networks_disparity(
     code, _, err = run_fetch(capsys, NAME, "--source", url, *again, *options)
     assert code == 0, err
     assert len(server.requests) == 1 and files_under(tmp_path / "again") == [f"{NAME}.onnx", f"{NAME}.pt"]
-    # int8 into a third folder: the IR beside the ONNX, the same provenance; up to date only as int8.
-    int8 = tmp_path / "int8"
-    quantize = ["--output-dir", str(int8), *options, "--quantize", "int8"]
-    code, stdout, err = run_fetch(capsys, NAME, "--source", url, *quantize)
-    assert code == 0, err
-    assert files_under(int8) == sorted(f"{NAME}{suffix}" for suffix in (".bin", ".onnx", ".pt", ".xml"))
-    int8_props = {p.key: p.value for p in onnx.load(str(int8 / f"{NAME}.onnx")).metadata_props}
-    assert int8_props["mrm.source_sha256"] == sha and "int8" in int8_props["mrm.quantization"]
-    code, stdout, err = run_fetch(capsys, NAME, "--source", url, *quantize)
-    assert code == 0 and "up to date" in stdout, err
-    code, stdout, err = run_fetch(capsys, NAME, "--source", url, "--output-dir", str(int8), *options)
-    assert (
-        code == 0 and "up to date" not in stdout and "mrm.quantization" not in _props(int8 / f"{NAME}.onnx")
-    )
+    # int8 into a third folder (where the OpenVINO EP runs; elsewhere refused in one line, nothing written).
+    _check_int8_fetch(capsys, url, tmp_path / "int8", options, sha)
 
     # Again into the first folder: up to date, nothing requested or rewritten.
     mtime = (out / f"{NAME}.onnx").stat().st_mtime_ns

@@ -14,6 +14,7 @@ import pytest
 
 from service.contract import parse_metadata
 from tests.conftest import REPO
+from tests.openvino_ep import OPENVINO_EXPECTED
 
 pytestmark = pytest.mark.slow
 
@@ -83,4 +84,8 @@ def test_installed_wheel_exports_and_verifies_in_an_empty_directory(tmp_path: Pa
     )
     assert done.returncode == 0, done.stderr[-2000:]
     assert "calibration 3 images" in done.stdout and "wrote int8.onnx" in done.stdout
-    assert {p.name for p in cwd.iterdir()} == {"m.onnx", "int8.onnx", "int8.xml", "int8.bin"}
+    if OPENVINO_EXPECTED:  # NNCF: the IR beside the wrapper
+        assert {p.name for p in cwd.iterdir()} == {"m.onnx", "int8.onnx", "int8.xml", "int8.bin"}
+    else:  # no OpenVINO EP here (an AMD CPU): onnxruntime's QDQ, one file
+        assert "int8: onnxruntime QDQ" in done.stdout
+        assert {p.name for p in cwd.iterdir()} == {"m.onnx", "int8.onnx"}

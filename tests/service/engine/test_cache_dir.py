@@ -13,6 +13,7 @@ from service.contract import OPENVINO_EP
 from service.engine.openvino import available_providers
 from service.http.app import load_configured_session
 from service.settings import Settings
+from tests.openvino_ep import requires_openvino
 
 
 def test_cache_dir_from_the_environment_and_the_flag(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -22,6 +23,7 @@ def test_cache_dir_from_the_environment_and_the_flag(tmp_path: Path, monkeypatch
     assert settings_from(args).cache_dir == tmp_path / "flag"
 
 
+@requires_openvino
 def test_openvino_fills_the_cache_and_answers_alike_from_it(model_path: Path, tmp_path: Path) -> None:
     assert OPENVINO_EP in available_providers(), "install the serve extra (onnxruntime-ep-openvino)"
     settings = Settings(model_path=model_path, cache_dir=tmp_path, provider="openvino", warmup_runs=0)

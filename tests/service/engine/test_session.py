@@ -4,8 +4,6 @@ providers, threads, predictions. tests/export/test_served_export.py runs it on a
 from __future__ import annotations
 
 import json
-import platform
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +11,7 @@ import onnx
 import pytest
 
 from service.contract import CPU_EP, OPENVINO_EP
-from service.engine.openvino import available_providers, provider_options
+from service.engine.openvino import available_providers, provider_options, unavailable_reason
 from service.engine.session import (
     DepthSession,
     SessionConfig,
@@ -23,26 +21,26 @@ from service.engine.session import (
     resolve_precision,
 )
 from service.errors import ModelLoadError
+from tests.openvino_ep import OPENVINO_EXPECTED
 from tests.service.conftest import NET_SIZE, ReferenceDisparities, Variant
 from tests.tiny_onnx import tiny_disparity
 
 HAS_OPENVINO = OPENVINO_EP in available_providers()
-#: Where the serve extra installs the onnxruntime-ep-openvino plugin (pyproject.toml); plain onnxruntime elsewhere.
-OPENVINO_PLATFORM = sys.platform == "linux" and platform.machine() == "x86_64"
 
 
 def _has_openvino_else_check_its_absence(model_path: Path) -> bool:
-    """True where onnxruntime has the OpenVINO EP, which it must on OPENVINO_PLATFORM. Elsewhere checks what
-    the service does without it (`auto` on the CPU provider, `openvino` a ModelLoadError) and returns False:
-    the OpenVINO tests then have nothing more to check there, and none is skipped."""
-    assert HAS_OPENVINO or not OPENVINO_PLATFORM, (
+    """True where onnxruntime has the OpenVINO EP, which it must where `OPENVINO_EXPECTED`. Elsewhere checks
+    what the service does without it (`auto` on the CPU provider, `openvino` a ModelLoadError naming why) and
+    returns False: the OpenVINO tests then have nothing more to check there, and none is skipped."""
+    assert HAS_OPENVINO or not OPENVINO_EXPECTED, (
         "no OpenVINO EP: install the serve extra (onnxruntime-ep-openvino)"
     )
     if HAS_OPENVINO:
         return True
     assert load_session(model_path, SessionConfig(provider="auto")).providers == (CPU_EP,)
-    with pytest.raises(ModelLoadError, match="requested but onnxruntime offers only"):
+    with pytest.raises(ModelLoadError, match="requested but onnxruntime offers only") as raised:
         load_session(model_path, SessionConfig(provider="openvino"))
+    assert str(unavailable_reason()) in str(raised.value)
     return False
 
 

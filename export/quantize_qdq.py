@@ -1,0 +1,164 @@
+"""int8 for onnxruntime's CPU EP: the verified fp32 graph quantized by onnxruntime itself (QDQ), one ONNX file.
+
+For CPUs where the OpenVINO EP does not run (the plugin offers no device on AMD CPUs, `service.engine.openvino`),
+so the NNCF route of `export.quantize` cannot be served. Route: `onnxruntime.quantization.quantize_static` in QDQ
+format on the convolutions only (onnxruntime fuses each into a `QLinearConv`; the deconvolutions, warps and
+correlation stay fp32), per-channel symmetric int8 weights with `reduce_range` (7 bits), uint8 activations,
+MinMax calibration on real frames (each at its own size). Why 7-bit weights: without VNNI the u8 x s8 pairs are
+summed in a saturating 16-bit intermediate (`service.engine.cpu`); 7-bit weights keep every pair in range, as
+NNCF's `overflow_fix=enable` does, so the model is recorded with that value and is served on every CPU class.
+Why the convolutions only: they are the FLOPs, and quantizing the rest adds requantization and error
+(docs/benchmarks.md has the figures).
+
+Checks as `export.quantize`: the file passes the service's contract on the CPU EP, and the int8 disparity on the
+held-out images against the fp32 graph on the CPU EP must have a mean relative error of at most `max_rel_error`,
+else `ExportError` and nothing is written (the file is written in a temporary folder beside OUTPUT and renamed
+into place after the checks).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from export.frames import packaged_calibration_images
+from export.onnx_export import ExportError, check_contract, packaged_verify_frame, read_rgb
+from export.quantize import (
+    MAX_REL_ERROR,
+    QuantizationReport,
+    check_error,
+    int8_metadata,
+    relative_errors,
+    run_all,
+)
+from service.contract import CPU_EP, INPUT_NAME, META_INT8_PRESET, META_QUANTIZATION
+from service.engine.cpu import OVERFLOW_FIX_ALL, cpu_class, cpu_flags
+
+log = logging.getLogger(__name__)
+
+QDQ_TAG = "int8 onnxruntime QDQ (convolutions; per-channel 7-bit weights, uint8 activations, MinMax)"
+#: `mrm.int8_preset` of a QDQ model.
+QDQ_PRESET = "onnxruntime-qdq-minmax"
+#: The operators quantized (module docstring).
+QUANTIZED_OPS = ("Conv",)
+
+
+class _Frames:
+    """onnxruntime's `CalibrationDataReader` protocol over image files: one (1, H, W, 3) uint8 feed each."""
+
+    def __init__(self, images: Sequence[Path]) -> None:
+        self._feeds: Iterator[dict[str, np.ndarray]] = ({INPUT_NAME: read_rgb(path)[None]} for path in images)
+
+    def get_next(self) -> dict[str, np.ndarray] | None:
+        return next(self._feeds, None)
+
+
+def _not_the_preprocessing_hint(record: logging.LogRecord) -> bool:
+    """False for onnxruntime.quantization's advice (on the root logger) to run its model pre-processing, which
+    this graph does not need: onnxruntime's own optimiser fuses the QDQ pairs at load time."""
+    return "pre-processing before quantization" not in record.getMessage()
+
+
+def _write_qdq(fp32_model: Path, target: Path, calibration_images: Sequence[Path]) -> int:
+    """The QDQ model of `fp32_model` at `target`; the number of its QuantizeLinear nodes."""
+    import onnx
+
+    log.info("quantize: onnxruntime QDQ calibration on %d images", len(calibration_images))
+    reader: Any = _Frames(calibration_images)
+    root = logging.getLogger()
+    root.addFilter(_not_the_preprocessing_hint)
+    try:
+        _quantize_static(fp32_model, target, reader)
+    finally:
+        root.removeFilter(_not_the_preprocessing_hint)
+    graph = onnx.load(str(target), load_external_data=False).graph
+    return sum(1 for node in graph.node if node.op_type == "QuantizeLinear")
+
+
+def _quantize_static(fp32_model: Path, target: Path, reader: Any) -> None:
+    """onnxruntime's static quantization with the settings of the module docstring."""
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+
+    quantize_static(
+        str(fp32_model),
+        str(target),
+        reader,
+        quant_format=QuantFormat.QDQ,
+        op_types_to_quantize=list(QUANTIZED_OPS),
+        per_channel=True,
+        reduce_range=True,
+        activation_type=QuantType.QUInt8,
+        weight_type=QuantType.QInt8,
+        calibrate_method=CalibrationMethod.MinMax,
+    )
+
+
+def _errors(fp32_model: Path, int8_model: Path, images: Sequence[Path]) -> tuple[list[np.ndarray], float]:
+    """(per-pixel relative errors of each image, max |diff| px) of the QDQ model against fp32, both on the
+    CPU EP."""
+    pairs = list(zip(run_all(fp32_model, images, CPU_EP), run_all(int8_model, images, CPU_EP), strict=True))
+    rel = [relative_errors(ref, got) for ref, got in pairs]
+    return rel, max(float(np.abs(got.astype(np.float64) - ref).max()) for ref, got in pairs)
+
+
+def _record(path: Path, report: QuantizationReport) -> None:
+    """Add `mrm.quantization` and the measured `mrm.int8_*` keys to the model at `path`."""
+    import onnx
+
+    model = onnx.load(str(path))
+    metadata = {**int8_metadata(report), META_INT8_PRESET: QDQ_PRESET, META_QUANTIZATION: QDQ_TAG}
+    for key, value in metadata.items():
+        model.metadata_props.add(key=key, value=value)
+    onnx.save(model, str(path))
+
+
+def quantize_qdq(
+    fp32_model: Path,
+    output: Path,
+    calibration_images: Sequence[Path] | None = None,
+    evaluation_images: Sequence[Path] | None = None,
+    *,
+    max_rel_error: float = MAX_REL_ERROR,
+) -> QuantizationReport:
+    """Write the QDQ int8 model of `fp32_model` to `output` and measure it (module docstring). Defaults and
+    errors as `export.quantize.quantize_model`; `ExportError` (one line, nothing written) on failure."""
+    calibration_images = packaged_calibration_images() if calibration_images is None else calibration_images
+    evaluation_images = [packaged_verify_frame()] if evaluation_images is None else evaluation_images
+    if not calibration_images or not evaluation_images:
+        raise ExportError("int8 needs calibration and evaluation images")
+    output = Path(output)
+    with tempfile.TemporaryDirectory(prefix=".mrm-int8-", dir=output.resolve().parent) as folder:
+        tmp = Path(folder) / output.name
+        try:
+            quantize_nodes = _write_qdq(Path(fp32_model), tmp, calibration_images)
+            check_contract(tmp, CPU_EP)
+            log.info("quantize: int8 vs fp32 on %d images", len(evaluation_images))
+            per_image, max_abs = _errors(Path(fp32_model), tmp, evaluation_images)
+            rel = np.concatenate(per_image)
+            report = QuantizationReport(
+                output=output,
+                calibration_images=len(calibration_images),
+                evaluation_images=len(evaluation_images),
+                fake_quantize_nodes=quantize_nodes,
+                mean_rel_error=float(rel.mean()),
+                worst_image_rel_error=max(float(image.mean()) for image in per_image),
+                cpu_class=cpu_class(cpu_flags()),
+                overflow_fix=OVERFLOW_FIX_ALL,
+                p99_rel_error=float(np.percentile(rel, 99)),
+                max_abs_error_px=max_abs,
+                backend="onnxruntime",
+            )
+            check_error(report.mean_rel_error, max_rel_error, len(evaluation_images))
+            _record(tmp, report)
+        except ExportError:
+            raise
+        except Exception as exc:  # onnxruntime and onnx raise many types
+            raise ExportError(f"int8 failed: {' '.join(str(exc).split())[:300]}; nothing written") from exc
+        os.replace(tmp, output)
+    return report
