@@ -29,7 +29,7 @@ import os
 import sys
 import tempfile
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -205,14 +205,48 @@ def _write_int8(fp32_model: Path, target: Path, calibration_images: Sequence[Pat
     return sum(1 for op in quantized.get_ops() if op.get_type_name() == "FakeQuantize")
 
 
-def _errors(fp32_model: Path, int8_model: Path, images: Sequence[Path]) -> tuple[list[np.ndarray], float]:
-    """(per-pixel relative errors of each image, max |diff| px) of the int8 model on OpenVINO against fp32 on
-    the CPU EP."""
+def measure(
+    fp32_model: Path,
+    int8_model: Path,
+    provider: str,
+    images: Sequence[Path],
+    made: QuantizationReport,
+) -> QuantizationReport:
+    """`made` (what was written: its error fields are placeholders) with the errors of the int8 model on
+    `provider` against fp32 on the CPU EP on `images` filled in."""
+    log.info("quantize: int8 vs fp32 on %d images", len(images))
     fp32_px = run_all(fp32_model, images, CPU_EP)  # one session at a time: each holds GBs at 384x1280
-    int8_px = run_all(int8_model, images, OPENVINO_EP)
+    int8_px = run_all(int8_model, images, provider)
     pairs = list(zip(fp32_px, int8_px, strict=True))
-    rel = [relative_errors(ref, got) for ref, got in pairs]
-    return rel, max(float(np.abs(got.astype(np.float64) - ref).max()) for ref, got in pairs)
+    per_image = [relative_errors(ref, got) for ref, got in pairs]
+    rel = np.concatenate(per_image)
+    return replace(
+        made,
+        evaluation_images=len(images),
+        mean_rel_error=float(rel.mean()),
+        worst_image_rel_error=max(float(image.mean()) for image in per_image),
+        p99_rel_error=float(np.percentile(rel, 99)),
+        max_abs_error_px=max(float(np.abs(got.astype(np.float64) - ref).max()) for ref, got in pairs),
+    )
+
+
+def unmeasured(
+    output: Path, calibration_images: int, nodes: int, overflow_fix: str, backend: str
+) -> QuantizationReport:
+    """The report of an int8 model just written, before `measure` (errors 0, this machine's CPU class)."""
+    return QuantizationReport(
+        output=output,
+        calibration_images=calibration_images,
+        evaluation_images=0,
+        fake_quantize_nodes=nodes,
+        mean_rel_error=0.0,
+        worst_image_rel_error=0.0,
+        cpu_class=cpu_class(cpu_flags()),
+        overflow_fix=overflow_fix,
+        p99_rel_error=0.0,
+        max_abs_error_px=0.0,
+        backend=backend,
+    )
 
 
 def check_error(mean_rel_error: float, max_rel_error: float, images: int) -> None:
@@ -320,21 +354,8 @@ def quantize_model(
         try:
             fake_quantize = _write_int8(Path(fp32_model), tmp, calibration_images, overflow_fix)
             check_contract(tmp, OPENVINO_EP)
-            log.info("quantize: int8 vs fp32 on %d images", len(evaluation_images))
-            per_image, max_abs = _errors(Path(fp32_model), tmp, evaluation_images)
-            rel = np.concatenate(per_image)
-            report = QuantizationReport(
-                output=output,
-                calibration_images=len(calibration_images),
-                evaluation_images=len(evaluation_images),
-                fake_quantize_nodes=fake_quantize,
-                mean_rel_error=float(rel.mean()),
-                worst_image_rel_error=max(float(image.mean()) for image in per_image),
-                cpu_class=here,
-                overflow_fix=overflow_fix,
-                p99_rel_error=float(np.percentile(rel, 99)),
-                max_abs_error_px=max_abs,
-            )
+            made = unmeasured(output, len(calibration_images), fake_quantize, overflow_fix, "nncf")
+            report = measure(Path(fp32_model), tmp, OPENVINO_EP, evaluation_images, made)
             check_error(report.mean_rel_error, max_rel_error, len(evaluation_images))
             _record(Path(fp32_model), tmp, report)
         except ExportError:

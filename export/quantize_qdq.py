@@ -29,16 +29,9 @@ import numpy as np
 
 from export.frames import packaged_calibration_images
 from export.onnx_export import ExportError, check_contract, packaged_verify_frame, read_rgb
-from export.quantize import (
-    MAX_REL_ERROR,
-    QuantizationReport,
-    check_error,
-    int8_metadata,
-    relative_errors,
-    run_all,
-)
+from export.quantize import MAX_REL_ERROR, QuantizationReport, check_error, int8_metadata, measure, unmeasured
 from service.contract import CPU_EP, INPUT_NAME, META_INT8_PRESET, META_QUANTIZATION
-from service.engine.cpu import OVERFLOW_FIX_ALL, cpu_class, cpu_flags
+from service.engine.cpu import OVERFLOW_FIX_ALL
 
 log = logging.getLogger(__name__)
 
@@ -99,14 +92,6 @@ def _quantize_static(fp32_model: Path, target: Path, reader: Any) -> None:
     )
 
 
-def _errors(fp32_model: Path, int8_model: Path, images: Sequence[Path]) -> tuple[list[np.ndarray], float]:
-    """(per-pixel relative errors of each image, max |diff| px) of the QDQ model against fp32, both on the
-    CPU EP."""
-    pairs = list(zip(run_all(fp32_model, images, CPU_EP), run_all(int8_model, images, CPU_EP), strict=True))
-    rel = [relative_errors(ref, got) for ref, got in pairs]
-    return rel, max(float(np.abs(got.astype(np.float64) - ref).max()) for ref, got in pairs)
-
-
 def _record(path: Path, report: QuantizationReport) -> None:
     """Add `mrm.quantization` and the measured `mrm.int8_*` keys to the model at `path`."""
     import onnx
@@ -138,22 +123,10 @@ def quantize_qdq(
         try:
             quantize_nodes = _write_qdq(Path(fp32_model), tmp, calibration_images)
             check_contract(tmp, CPU_EP)
-            log.info("quantize: int8 vs fp32 on %d images", len(evaluation_images))
-            per_image, max_abs = _errors(Path(fp32_model), tmp, evaluation_images)
-            rel = np.concatenate(per_image)
-            report = QuantizationReport(
-                output=output,
-                calibration_images=len(calibration_images),
-                evaluation_images=len(evaluation_images),
-                fake_quantize_nodes=quantize_nodes,
-                mean_rel_error=float(rel.mean()),
-                worst_image_rel_error=max(float(image.mean()) for image in per_image),
-                cpu_class=cpu_class(cpu_flags()),
-                overflow_fix=OVERFLOW_FIX_ALL,
-                p99_rel_error=float(np.percentile(rel, 99)),
-                max_abs_error_px=max_abs,
-                backend="onnxruntime",
+            made = unmeasured(
+                output, len(calibration_images), quantize_nodes, OVERFLOW_FIX_ALL, "onnxruntime"
             )
+            report = measure(Path(fp32_model), tmp, CPU_EP, evaluation_images, made)
             check_error(report.mean_rel_error, max_rel_error, len(evaluation_images))
             _record(tmp, report)
         except ExportError:

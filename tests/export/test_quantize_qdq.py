@@ -3,8 +3,6 @@ service serves on the CPU EP, within the 1 % bar on held-out frames; where `auto
 
 from __future__ import annotations
 
-import contextlib
-import io
 import shutil
 from pathlib import Path
 
@@ -22,23 +20,25 @@ from model.checkpoint import load_checkpoint
 from service.contract import CPU_EP
 from service.engine.cpu import cpu_class, cpu_flags
 from service.engine.session import SessionConfig, load_session
-from tests.conftest import DATA
 from tests.export.test_onnx_export import write_he_checkpoint
+from tests.export.test_quantize import ARGS, HELD_OUT, _export
 from tests.openvino_ep import OPENVINO_EXPECTED
 
 NET_SIZE = (64, 128)
-ARGS = ["--net-size", "64x128"]
-HELD_OUT = (
-    DATA / "middlebury2003_cones_Q" / "left.png",
-    DATA / "sceneflow_flyingthings3d_sample" / "RGB_cleanpass" / "left" / "A-0032-0006.png",
-)
 
 
-def _export(argv: list[str]) -> tuple[int, str]:
-    stdout = io.StringIO()
-    with contextlib.redirect_stdout(stdout):
-        code = main(argv)
-    return code, stdout.getvalue()
+def _random_int8(output: Path) -> list[str]:
+    """mrm-export arguments: a random-init network at 64x128, int8 by onnxruntime into `output`."""
+    return [
+        "--random-init",
+        "--output",
+        str(output),
+        *ARGS,
+        "--quantize",
+        "int8",
+        "--int8-backend",
+        "onnxruntime",
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -88,17 +88,7 @@ def test_the_service_serves_it_on_the_cpu_provider_close_to_fp32_pytorch(qdq) ->
 
 def test_an_error_over_the_limit_writes_nothing(tmp_path: Path, capsys) -> None:
     output = tmp_path / "out" / "m.onnx"
-    argv = [
-        "--random-init",
-        "--output",
-        str(output),
-        *ARGS,
-        "--quantize",
-        "int8",
-        "--int8-backend",
-        "onnxruntime",
-    ]
-    code = main([*argv, "--max-int8-error", "0"])
+    code = main([*_random_int8(output), "--max-int8-error", "0"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1 and err[-1].startswith("mrm-export: error: int8 mean relative error")
     assert list(output.parent.iterdir()) == []
@@ -113,17 +103,7 @@ def test_auto_is_nncf_exactly_where_openvino_runs() -> None:
 
 def test_the_qdq_backend_takes_no_other_overflow_fix(tmp_path: Path, capsys) -> None:
     output = tmp_path / "m.onnx"
-    argv = [
-        "--random-init",
-        "--output",
-        str(output),
-        *ARGS,
-        "--quantize",
-        "int8",
-        "--int8-backend",
-        "onnxruntime",
-    ]
-    assert main([*argv, "--int8-overflow-fix", "disable"]) == 1
+    assert main([*_random_int8(output), "--int8-overflow-fix", "disable"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1] == "mrm-export: error: onnxruntime's int8 always has 7-bit weights (overflow_fix enable)"
     assert not output.exists()
