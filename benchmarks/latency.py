@@ -79,7 +79,7 @@ from model.cli_common import CliError, OneLineArgumentParser
 from service.contract import CPU_EP, CUDA_EP, OPENVINO_EP, TENSORRT_EP
 from service.engine.cpu import cpu_flags
 from service.engine.openvino import available_providers, unavailable_reason
-from service.engine.session import BF16_CPU_FLAGS, available_cores
+from service.engine.session import available_cores, resolve_precision
 from service.errors import ModelLoadError
 
 PROG = "mrm-bench"
@@ -158,6 +158,11 @@ class Floor:
     gemm_tflops: Mapping[str, Mapping[int, float]]  # dtype -> threads -> median TFLOP/s
     gemm_samples_s: Mapping[str, Mapping[int, tuple[float, ...]]]
 
+    @property
+    def threads(self) -> list[int]:
+        """The thread counts timed, ascending (the same for every dtype)."""
+        return sorted(next(iter(self.gemm_tflops.values())))
+
     def dtype(self, threads: int) -> str:
         """The dtype of the fastest GEMM on `threads` threads: the floor's."""
         return max(self.gemm_tflops, key=lambda dtype: self.gemm_tflops[dtype][threads])
@@ -180,13 +185,12 @@ class Report:
 
     def to_dict(self) -> dict[str, Any]:
         floor = asdict(self.floor)
-        threads = sorted(next(iter(self.floor.gemm_tflops.values())))
         floor["floor_s"] = {
             f"{'flip' if flip else 'noflip'}-t{t}": self.floor.seconds(flip, t)
-            for t in threads
+            for t in self.floor.threads
             for flip in (True, False)
         }
-        floor["floor_dtype"] = {f"t{t}": self.floor.dtype(t) for t in threads}
+        floor["floor_dtype"] = {f"t{t}": self.floor.dtype(t) for t in self.floor.threads}
         return {
             "command": self.command,
             "machine": dict(self.machine),
@@ -221,10 +225,10 @@ GEMM_DTYPES = ("fp32", "bf16")
 
 
 def floor_dtypes(flags: frozenset[str]) -> tuple[str, ...]:
-    """The GEMM dtypes to time on a CPU with `flags`: bf16 only where it is native
-    (`service.engine.session.BF16_CPU_FLAGS`): emulated it is far slower than fp32 (a 4096 GEMM takes minutes),
-    so it cannot be the fastest."""
-    return GEMM_DTYPES if any(flag in flags for flag in BF16_CPU_FLAGS) else ("fp32",)
+    """The GEMM dtypes to time on a CPU with `flags`: bf16 only where it is native (where the service's `auto`
+    precision is bf16, `service.engine.session.resolve_precision`): emulated it is far slower than fp32 (a 4096
+    GEMM takes minutes), so it cannot be the fastest."""
+    return GEMM_DTYPES if resolve_precision("auto", flags) == "bf16" else ("fp32",)
 
 
 def gemm_rate(dtype: str, threads: int, size: int, runs: int) -> tuple[float, tuple[float, ...]]:
@@ -565,7 +569,7 @@ def format_table(report: Report) -> str:
         f"network: {floor.gflop_per_pass:.2f} GFLOP per pass at {floor.net_size[0]}x{floor.net_size[1]} "
         "(torch.utils.flop_counter; x2 with flip)",
     ]
-    for t in sorted(next(iter(floor.gemm_tflops.values()))):
+    for t in floor.threads:
         rates = ", ".join(f"{dtype} {floor.gemm_tflops[dtype][t]:.3f}" for dtype in floor.gemm_tflops)
         lines.append(
             f"GEMM {floor.gemm_size}x{floor.gemm_size}, {t} thread(s): {rates} TFLOP/s (median) -> floor at "

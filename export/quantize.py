@@ -29,7 +29,7 @@ import os
 import sys
 import tempfile
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -210,43 +210,49 @@ def measure(
     int8_model: Path,
     provider: str,
     images: Sequence[Path],
-    made: QuantizationReport,
+    *,
+    output: Path,
+    calibration_images: int,
+    nodes: int,
+    overflow_fix: str,
+    backend: str,
 ) -> QuantizationReport:
-    """`made` (what was written: its error fields are placeholders) with the errors of the int8 model on
-    `provider` against fp32 on the CPU EP on `images` filled in."""
+    """The report of the int8 model `int8_model` (to be moved to `output`; made from `calibration_images`
+    frames, `nodes` quantizer nodes, by `backend` with `overflow_fix`): its errors on `provider` against
+    `fp32_model` on the CPU EP on `images`, and this machine's CPU class."""
     log.info("quantize: int8 vs fp32 on %d images", len(images))
     fp32_px = run_all(fp32_model, images, CPU_EP)  # one session at a time: each holds GBs at 384x1280
     int8_px = run_all(int8_model, images, provider)
     pairs = list(zip(fp32_px, int8_px, strict=True))
     per_image = [relative_errors(ref, got) for ref, got in pairs]
     rel = np.concatenate(per_image)
-    return replace(
-        made,
-        evaluation_images=len(images),
-        mean_rel_error=float(rel.mean()),
-        worst_image_rel_error=max(float(image.mean()) for image in per_image),
-        p99_rel_error=float(np.percentile(rel, 99)),
-        max_abs_error_px=max(float(np.abs(got.astype(np.float64) - ref).max()) for ref, got in pairs),
-    )
-
-
-def unmeasured(
-    output: Path, calibration_images: int, nodes: int, overflow_fix: str, backend: str
-) -> QuantizationReport:
-    """The report of an int8 model just written, before `measure` (errors 0, this machine's CPU class)."""
     return QuantizationReport(
         output=output,
         calibration_images=calibration_images,
-        evaluation_images=0,
+        evaluation_images=len(images),
         fake_quantize_nodes=nodes,
-        mean_rel_error=0.0,
-        worst_image_rel_error=0.0,
+        mean_rel_error=float(rel.mean()),
+        worst_image_rel_error=max(float(image.mean()) for image in per_image),
         cpu_class=cpu_class(cpu_flags()),
         overflow_fix=overflow_fix,
-        p99_rel_error=0.0,
-        max_abs_error_px=0.0,
+        p99_rel_error=float(np.percentile(rel, 99)),
+        max_abs_error_px=max(float(np.abs(got.astype(np.float64) - ref).max()) for ref, got in pairs),
         backend=backend,
     )
+
+
+def default_images(
+    calibration_images: Sequence[Path] | None, evaluation_images: Sequence[Path] | None
+) -> tuple[Sequence[Path], Sequence[Path]]:
+    """The calibration and evaluation images, None meaning the packaged calibration frames and the packaged
+    verification frame (which is not one of them); ExportError where either is empty."""
+    if calibration_images is None:
+        calibration_images = packaged_calibration_images()
+    if evaluation_images is None:
+        evaluation_images = [packaged_verify_frame()]
+    if not calibration_images or not evaluation_images:
+        raise ExportError("int8 needs calibration and evaluation images")
+    return calibration_images, evaluation_images
 
 
 def check_error(mean_rel_error: float, max_rel_error: float, images: int) -> None:
@@ -342,20 +348,24 @@ def quantize_model(
     resolve_backend("nncf")
     here = cpu_class(cpu_flags())
     overflow_fix = resolve_overflow_fix(overflow_fix, here)
-    if calibration_images is None:
-        calibration_images = packaged_calibration_images()
-    if evaluation_images is None:
-        evaluation_images = [packaged_verify_frame()]
-    if not calibration_images or not evaluation_images:
-        raise ExportError("int8 needs calibration and evaluation images")
+    calibration_images, evaluation_images = default_images(calibration_images, evaluation_images)
     output = Path(output)
     with tempfile.TemporaryDirectory(prefix=".mrm-int8-", dir=output.resolve().parent) as folder:
         tmp = Path(folder) / output.name
         try:
             fake_quantize = _write_int8(Path(fp32_model), tmp, calibration_images, overflow_fix)
             check_contract(tmp, OPENVINO_EP)
-            made = unmeasured(output, len(calibration_images), fake_quantize, overflow_fix, "nncf")
-            report = measure(Path(fp32_model), tmp, OPENVINO_EP, evaluation_images, made)
+            report = measure(
+                Path(fp32_model),
+                tmp,
+                OPENVINO_EP,
+                evaluation_images,
+                output=output,
+                calibration_images=len(calibration_images),
+                nodes=fake_quantize,
+                overflow_fix=overflow_fix,
+                backend="nncf",
+            )
             check_error(report.mean_rel_error, max_rel_error, len(evaluation_images))
             _record(Path(fp32_model), tmp, report)
         except ExportError:

@@ -7,8 +7,8 @@ correlation stay fp32), per-channel symmetric int8 weights with `reduce_range` (
 MinMax calibration on real frames (each at its own size). Why 7-bit weights: without VNNI the u8 x s8 pairs are
 summed in a saturating 16-bit intermediate (`service.engine.cpu`); 7-bit weights keep every pair in range, as
 NNCF's `overflow_fix=enable` does, so the model is recorded with that value and is served on every CPU class.
-Why the convolutions only: they are the FLOPs, and quantizing the rest adds requantization and error
-(docs/benchmarks.md has the figures).
+Why the convolutions only: they are the FLOPs; quantizing the Relus and the deconvolutions as well took the same
+time (docs/benchmarks.md).
 
 Checks as `export.quantize`: the file passes the service's contract on the CPU EP, and the int8 disparity on the
 held-out images against the fp32 graph on the CPU EP must have a mean relative error of at most `max_rel_error`,
@@ -27,9 +27,15 @@ from typing import Any
 
 import numpy as np
 
-from export.frames import packaged_calibration_images
-from export.onnx_export import ExportError, check_contract, packaged_verify_frame, read_rgb
-from export.quantize import MAX_REL_ERROR, QuantizationReport, check_error, int8_metadata, measure, unmeasured
+from export.onnx_export import ExportError, check_contract, read_rgb
+from export.quantize import (
+    MAX_REL_ERROR,
+    QuantizationReport,
+    check_error,
+    default_images,
+    int8_metadata,
+    measure,
+)
 from service.contract import CPU_EP, INPUT_NAME, META_INT8_PRESET, META_QUANTIZATION
 from service.engine.cpu import OVERFLOW_FIX_ALL
 
@@ -113,20 +119,24 @@ def quantize_qdq(
 ) -> QuantizationReport:
     """Write the QDQ int8 model of `fp32_model` to `output` and measure it (module docstring). Defaults and
     errors as `export.quantize.quantize_model`; `ExportError` (one line, nothing written) on failure."""
-    calibration_images = packaged_calibration_images() if calibration_images is None else calibration_images
-    evaluation_images = [packaged_verify_frame()] if evaluation_images is None else evaluation_images
-    if not calibration_images or not evaluation_images:
-        raise ExportError("int8 needs calibration and evaluation images")
+    calibration_images, evaluation_images = default_images(calibration_images, evaluation_images)
     output = Path(output)
     with tempfile.TemporaryDirectory(prefix=".mrm-int8-", dir=output.resolve().parent) as folder:
         tmp = Path(folder) / output.name
         try:
             quantize_nodes = _write_qdq(Path(fp32_model), tmp, calibration_images)
             check_contract(tmp, CPU_EP)
-            made = unmeasured(
-                output, len(calibration_images), quantize_nodes, OVERFLOW_FIX_ALL, "onnxruntime"
+            report = measure(
+                Path(fp32_model),
+                tmp,
+                CPU_EP,
+                evaluation_images,
+                output=output,
+                calibration_images=len(calibration_images),
+                nodes=quantize_nodes,
+                overflow_fix=OVERFLOW_FIX_ALL,
+                backend="onnxruntime",
             )
-            report = measure(Path(fp32_model), tmp, CPU_EP, evaluation_images, made)
             check_error(report.mean_rel_error, max_rel_error, len(evaluation_images))
             _record(tmp, report)
         except ExportError:
