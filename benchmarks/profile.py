@@ -1,25 +1,32 @@
-"""Where the served graph's time goes: `python -m benchmarks.profile --model M [--runs 5]`.
+"""Where the served graph's time goes: `python -m benchmarks.profile --model M [--runs 5] [--runtime auto]`.
 
-Prints OpenVINO's per-node performance counters (`PERF_COUNT`), averaged over `--runs` inferences after
-`--warmup`, summed two ways: by executed kernel type (`Convolution`, `Transpose`, `Reorder`, ...; with the
-kernel's implementation, e.g. `brgconv_avx512_amx_I8`) and by network stage (`STAGES`). The rows of each table
-sum to the total of the counters; beside it the median wall time of one inference, the runtime's overhead
-outside the nodes being the difference.
+Prints the runtime's per-node timings, averaged over `--runs` inferences after `--warmup`, summed two ways: by
+executed kernel type and by network stage (`STAGES`). The rows of each table sum to the total of the node
+timings; beside it the median wall time of one inference, the runtime's overhead outside the nodes being the
+difference. `--runtime auto` (default) profiles the runtime the service serves on this machine: OpenVINO where
+its EP runs, else onnxruntime's CPU EP (`service.engine.openvino.unavailable_reason`).
 
-Route: the model runs on the `openvino` runtime directly (`Core.compile_model` with `PERF_COUNT: YES`, then
-`InferRequest.get_profiling_info()`), not through onnxruntime: the OpenVINO plugin EP accepts `PERF_COUNT` in
-its `load_config` but exposes no per-node counters (onnxruntime's own profiler sees one node, the whole EP).
+OpenVINO route: the model runs on the `openvino` runtime directly (`Core.compile_model` with `PERF_COUNT: YES`,
+then `InferRequest.get_profiling_info()`), not through onnxruntime: the OpenVINO plugin EP accepts `PERF_COUNT`
+in its `load_config` but exposes no per-node counters (onnxruntime's own profiler sees one node, the whole EP).
 The configuration is the service's (`service.engine.openvino.provider_options`): one stream, `--threads`
 threads, the precision hint (`auto`: bf16 where the CPU runs it natively), batch 1 and H, W dynamic. An int8
 model (the `EPContext` wrapper of `export.quantize`) is profiled through the IR it names; an fp32 ONNX is read
-as it is. The input is `--image` (default: the packaged KITTI verification frame) at its own size.
+as it is. Kernel rows: OpenVINO's node type and implementation, e.g. `Convolution (brgconv_avx512_amx_I8)`.
 
-Stages come from the node names, which are the exporter's module paths (`/network/initial/conv3/Conv`), and, for
-the refinement's unscoped ops (`/network/refinement/Gather_2`), from the graph: the correlation is what is
-reachable from the outputs of its two feature convs `c_conv1a` / `c_conv1b` up to `r_conv1_1`; the other
-unscoped refinement ops are the two warps. Ops outside `/network/` are pre-processing when the network depends
-on them, else post-processing. Nodes that OpenVINO inserts (reorders, precision converts) carry names of their
-own; they are matched to the original node their name starts with, else counted as `inserted by OpenVINO`.
+onnxruntime route: the CPU EP session with the service's options (`service.engine.session.session_options`)
+and onnxruntime's profiler on; the node events of the timed runs (the last `--runs` `model_run` spans) are
+summed, and stages come from the optimised graph onnxruntime writes beside the trace (its node names are the
+trace's). Kernel rows: the operator, with its domain where it is not ONNX's, e.g. `Conv (nchwc)`.
+
+The input is `--image` (default: the packaged KITTI verification frame) at its own size. Stages come from the
+node names, which are the exporter's module paths (`/network/initial/conv3/Conv`), and, for the refinement's
+unscoped ops (`/network/refinement/Gather_2`), from the graph: the correlation is what is reachable from the
+outputs of its two feature convs `c_conv1a` / `c_conv1b` up to `r_conv1_1`; the other unscoped refinement ops
+are the two warps. Ops outside `/network/` are pre-processing when the network depends on them, else
+post-processing. Nodes that a runtime inserts or renames (reorders, precision converts, fused nodes) are matched
+to the original node their name starts with, else to the first exporter-named node downstream, else counted as
+`inserted by the runtime`.
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ import argparse
 import json
 import statistics
 import sys
+import tempfile
 import time
 from collections import defaultdict
 from collections.abc import Iterable, Mapping, Sequence
@@ -40,6 +48,8 @@ import numpy as np
 from model.cli_common import CliError, OneLineArgumentParser, setup_logging
 
 PROG = "python -m benchmarks.profile"
+INSERTED = "inserted by the runtime"
+RUNTIMES = ("auto", "openvino", "onnxruntime")
 #: Stage rows, in network order.
 STAGES = (
     "pre-processing",
@@ -49,7 +59,7 @@ STAGES = (
     "correlation",
     "refinement",
     "post-processing",
-    "inserted by OpenVINO",
+    INSERTED,
 )
 #: Module-path prefixes of the scoped stages.
 _PREFIXES = (
@@ -59,6 +69,8 @@ _PREFIXES = (
 _REFINEMENT = "/network/refinement/"
 _CORRELATION_CONVS = ("c_conv1a", "c_conv1b")
 _CORRELATION_END = "r_conv1_1"
+#: Suffix of onnxruntime's trace events of one node's kernel.
+_KERNEL_TIME = "_kernel_time"
 
 
 @dataclass(frozen=True)
@@ -66,6 +78,7 @@ class Profile:
     """Mean milliseconds per inference: per (stage), per (kernel type), and their total; wall time."""
 
     model: str
+    runtime: str
     precision: str
     threads: int
     runs: int
@@ -124,10 +137,28 @@ def _reach(start: Iterable[str], edges: Mapping[str, list[str]], allowed: Any) -
     return seen
 
 
+def _onnx_graph(graph: Any) -> tuple[list[str], dict[str, list[str]], dict[str, list[str]]]:
+    """(names, consumers, producers) of an `onnx.GraphProto`'s nodes."""
+    made_by = {output: node.name for node in graph.node for output in node.output}
+    consumers: dict[str, list[str]] = defaultdict(list)
+    producers: dict[str, list[str]] = defaultdict(list)
+    for node in graph.node:
+        for source in (made_by[value] for value in node.input if value in made_by):
+            consumers[source].append(node.name)
+            producers[node.name].append(source)
+    return [node.name for node in graph.node], consumers, producers
+
+
 def stage_map(model: Any) -> dict[str, str]:
     """Stage (one of STAGES) of every op of an `openvino.Model`, by friendly name (module docstring)."""
     names = [op.get_friendly_name() for op in model.get_ops()]
-    consumers, producers = _graph(model)
+    return stages_of(names, *_graph(model))
+
+
+def stages_of(
+    names: Sequence[str], consumers: Mapping[str, list[str]], producers: Mapping[str, list[str]]
+) -> dict[str, str]:
+    """Stage (one of STAGES) of each of a graph's nodes `names`, given its edges (module docstring)."""
     stages = {name: stage for name in names if (stage := _scoped_stage(name)) is not None}
 
     def unscoped_refinement(name: str) -> bool:
@@ -173,7 +204,7 @@ def stage_of(node_name: str, stages: Mapping[str, str], by_length: Sequence[str]
     for name in by_length:
         if node_name.startswith(name):
             return stages[name]
-    return "inserted by OpenVINO"
+    return INSERTED
 
 
 def ir_of(model: Path) -> Path:
@@ -214,32 +245,130 @@ def _kernel(info: Any) -> str:
     return f"{info.node_type} ({info.exec_type})" if info.exec_type else str(info.node_type)
 
 
-def profile_model(
-    model: Path, image: np.ndarray, precision: str, threads: int, runs: int, warmup: int
-) -> Profile:
-    """Profile `model` on `image` ((H, W, 3) uint8 RGB): `runs` timed inferences after `warmup`."""
+def _timed(infer: Any, runs: int, warmup: int) -> list[float]:
+    """Seconds of each of `runs` calls of `infer()` after `warmup` untimed ones."""
+    for _ in range(warmup):
+        infer()
+    walls = []
+    for _ in range(runs):
+        start = time.perf_counter()
+        infer()
+        walls.append(time.perf_counter() - start)
+    return walls
+
+
+def _openvino_nodes(
+    model: Path, batch: np.ndarray, precision: str, threads: int, runs: int, warmup: int
+) -> tuple[list[tuple[str, str, float]], list[float]]:
+    """((stage, kernel, ms per inference) of every executed node, wall seconds) on OpenVINO."""
     ov_model, compiled = _compile(model, precision, threads)
     stages = stage_map(ov_model)
     by_length = sorted(stages, key=len, reverse=True)
     request = compiled.create_infer_request()
-    batch = np.ascontiguousarray(image[None])
-    for _ in range(warmup):
+    rows: list[tuple[str, str, float]] = []
+
+    def infer() -> None:
         request.infer([batch])
+
+    walls = _timed(infer, 0, warmup)
+    for _ in range(runs):
+        walls += _timed(infer, 1, 0)
+        rows += [
+            (
+                stage_of(info.node_name, stages, by_length),
+                _kernel(info),
+                info.real_time.total_seconds() * 1e3 / runs,
+            )
+            for info in request.get_profiling_info()
+            if str(info.status) == "Status.EXECUTED"
+        ]
+    return rows, walls
+
+
+def _timed_events(events: list[dict[str, Any]], runs: int) -> list[dict[str, Any]]:
+    """The node events of onnxruntime's trace inside its last `runs` `model_run` spans."""
+    spans = sorted(
+        (e["ts"], e["ts"] + e["dur"])
+        for e in events
+        if e.get("cat") == "Session" and e["name"] == "model_run"
+    )[-runs:]
+    return [
+        e
+        for e in events
+        if e.get("cat") == "Node"
+        and e["name"].endswith(_KERNEL_TIME)
+        and any(start <= e["ts"] <= end for start, end in spans)
+    ]
+
+
+def _onnxruntime_nodes(
+    model: Path, batch: np.ndarray, threads: int, runs: int, warmup: int
+) -> tuple[list[tuple[str, str, float]], list[float]]:
+    """((stage, kernel, ms per inference) of every executed node, wall seconds) on onnxruntime's CPU EP."""
+    import onnx
+    import onnxruntime as ort
+
+    from service.contract import CPU_EP, INPUT_NAME
+    from service.engine.session import SessionConfig, session_options
+
+    with tempfile.TemporaryDirectory(prefix="mrm-profile-") as folder:
+        options = session_options(threads, SessionConfig(threads=threads))
+        options.enable_profiling = True
+        options.profile_file_prefix = str(Path(folder) / "trace")
+        options.optimized_model_filepath = str(Path(folder) / "optimized.onnx")
+        try:
+            session = ort.InferenceSession(str(model), options, providers=[CPU_EP])
+        except Exception as exc:  # onnxruntime's own types; an int8 EPContext model needs OpenVINO
+            raise CliError(f"onnxruntime's CPU EP cannot run {model}: {str(exc).splitlines()[0]}") from exc
+        walls = _timed(lambda: session.run(None, {INPUT_NAME: batch}), runs, warmup)
+        events = json.loads(Path(session.end_profiling()).read_text())
+        graph = onnx.load(options.optimized_model_filepath, load_external_data=False).graph
+    stages = stages_of(*_onnx_graph(graph))
+    by_length = sorted(stages, key=len, reverse=True)
+    domains = {node.name: node.domain for node in graph.node}
+    rows = []
+    for event in _timed_events(events, runs):
+        name = event["name"][: -len(_KERNEL_TIME)]
+        domain = domains.get(name, "").rpartition(".")[2]
+        kernel = f"{event['args']['op_name']} ({domain})" if domain else str(event["args"]["op_name"])
+        rows.append((stage_of(name, stages, by_length), kernel, event["dur"] / 1e3 / runs))
+    return rows, walls
+
+
+def resolve_runtime(runtime: str) -> str:
+    """`runtime` with `auto` resolved: the one the service serves on here (module docstring)."""
+    if runtime != "auto":
+        return runtime
+    from service.engine.openvino import unavailable_reason
+
+    return "openvino" if unavailable_reason() is None else "onnxruntime"
+
+
+def profile_model(
+    model: Path,
+    image: np.ndarray,
+    precision: str,
+    threads: int,
+    runs: int,
+    warmup: int,
+    runtime: str = "openvino",
+) -> Profile:
+    """Profile `model` on `image` ((H, W, 3) uint8 RGB) on `runtime` (`openvino` or `onnxruntime`): `runs`
+    timed inferences after `warmup`. `precision` is OpenVINO's hint (onnxruntime runs the graph's own)."""
+    batch = np.ascontiguousarray(image[None])
+    if runtime == "onnxruntime":
+        rows, walls = _onnxruntime_nodes(model, batch, threads, runs, warmup)
+        precision = "graph"
+    else:
+        rows, walls = _openvino_nodes(model, batch, precision, threads, runs, warmup)
     by_stage: dict[str, float] = dict.fromkeys(STAGES, 0.0)
     by_type: dict[str, float] = defaultdict(float)
-    walls: list[float] = []
-    for _ in range(runs):
-        start = time.perf_counter()
-        request.infer([batch])
-        walls.append(time.perf_counter() - start)
-        for info in request.get_profiling_info():
-            if str(info.status) != "Status.EXECUTED":
-                continue
-            ms = info.real_time.total_seconds() * 1e3 / runs
-            by_stage[stage_of(info.node_name, stages, by_length)] += ms
-            by_type[_kernel(info)] += ms
+    for stage, kernel, ms in rows:
+        by_stage[stage] += ms
+        by_type[kernel] += ms
     return Profile(
         model=str(model),
+        runtime=runtime,
         precision=precision,
         threads=threads,
         runs=runs,
@@ -265,10 +394,16 @@ def _table(title: str, rows: Mapping[str, float], total: float, limit: int | Non
     return lines
 
 
+def _route(profile: Profile) -> str:
+    if profile.runtime == "onnxruntime":
+        return "onnxruntime CPU EP"
+    return f"OpenVINO {profile.precision} hint"
+
+
 def format_profile(profile: Profile, top: int) -> str:
     """Both tables and the wall time as text."""
     head = (
-        f"{profile.model}: image {'x'.join(map(str, profile.image_shape))}, OpenVINO {profile.precision} hint, "
+        f"{profile.model}: image {'x'.join(map(str, profile.image_shape))}, {_route(profile)}, "
         f"{profile.threads} threads, mean of {profile.runs} runs; wall per inference median "
         f"{profile.wall_median_ms:.1f} ms (min {profile.wall_min_ms:.1f}, max {profile.wall_max_ms:.1f})"
     )
@@ -279,7 +414,7 @@ def format_profile(profile: Profile, top: int) -> str:
 
 def build_parser() -> OneLineArgumentParser:
     parser = OneLineArgumentParser(
-        prog=PROG, description="OpenVINO per-node profile, by stage and kernel type."
+        prog=PROG, description="Per-node profile (OpenVINO or onnxruntime), by stage and kernel type."
     )
     parser.add_argument(
         "--model", type=Path, required=True, help="an mrm-export ONNX (fp32, or int8 wrapper)"
@@ -290,7 +425,15 @@ def build_parser() -> OneLineArgumentParser:
     parser.add_argument("--runs", type=int, default=5, help="profiled runs (default 5)")
     parser.add_argument("--warmup", type=int, default=2, help="untimed runs first (default 2)")
     parser.add_argument("--threads", type=int, default=0, help="inference threads, 0 = the cores (default)")
-    parser.add_argument("--precision", default="auto", choices=["auto", "bf16", "f32"], help="precision hint")
+    parser.add_argument(
+        "--precision", default="auto", choices=["auto", "bf16", "f32"], help="OpenVINO's precision hint"
+    )
+    parser.add_argument(
+        "--runtime",
+        default="auto",
+        choices=list(RUNTIMES),
+        help="openvino, onnxruntime (its CPU EP); auto (default): the one the service serves on here",
+    )
     parser.add_argument("--top", type=int, default=15, help="kernel rows shown (default 15)")
     parser.add_argument("--json-out", type=Path, help="also write the profile as JSON")
     return parser
@@ -306,9 +449,9 @@ def _run(args: argparse.Namespace) -> int:
         raise CliError("--runs must be >= 1 and --warmup >= 0")
     image = read_rgb(args.image or packaged_verify_frame())
     threads = args.threads or available_cores()
-    profile = profile_model(
-        args.model, image, resolve_precision(args.precision), threads, args.runs, args.warmup
-    )
+    runtime = resolve_runtime(args.runtime)
+    precision = resolve_precision(args.precision)
+    profile = profile_model(args.model, image, precision, threads, args.runs, args.warmup, runtime)
     sys.stdout.write(format_profile(profile, args.top) + "\n")
     if args.json_out is not None:
         args.json_out.write_text(json.dumps(asdict(profile), indent=1) + "\n")

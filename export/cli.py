@@ -20,6 +20,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from export.options import DECONV_FORMS, resolve_deconv
 from model.cli_common import CliError, OneLineArgumentParser, setup_logging
 from model.sizes import DEFAULT_NET_SIZE, check_net_size
 
@@ -67,9 +68,12 @@ def build_parser() -> OneLineArgumentParser:
     )
     parser.add_argument(
         "--deconv",
-        choices=["transposed", "subpixel"],
-        default="transposed",
-        help="deconvolutions as ConvTranspose (default) or as 3x3 conv + DepthToSpace (same function)",
+        choices=["auto", *DECONV_FORMS],
+        default="auto",
+        help="deconvolutions as ConvTranspose (transposed), one 3x3 conv + DepthToSpace (subpixel) or s*s "
+        "2x2 convs interleaved (polyphase), the same function; auto (default): polyphase for a model that "
+        "runs on onnxruntime's CPU EP (int8 of --int8-backend onnxruntime; fp32 where the OpenVINO EP cannot "
+        "run), else transposed",
     )
     parser.add_argument(
         "--verify-images",
@@ -81,7 +85,7 @@ def build_parser() -> OneLineArgumentParser:
     parser.add_argument(
         "--quantize",
         choices=["int8"],
-        help="write an int8 model (NNCF; runs on the OpenVINO EP only) instead of fp32",
+        help="write an int8 model instead of fp32 (who quantizes: --int8-backend)",
     )
     parser.add_argument(
         "--calibration-dir",
@@ -130,6 +134,7 @@ def _run(args: argparse.Namespace) -> int:
             from export.quantize import resolve_backend
 
             args.int8_backend = resolve_backend(args.int8_backend or "auto")
+        deconv = resolve_deconv(args.deconv, args.int8_backend if args.quantize else None)
         verify_images = images_in(args.verify_images) if args.verify_images is not None else None
         with tempfile.TemporaryDirectory(prefix=".mrm-export-", dir=_parent(output)) as work:
             fp32_path = Path(work) / "fp32.onnx" if args.quantize else output
@@ -141,7 +146,7 @@ def _run(args: argparse.Namespace) -> int:
                 opset=args.opset,
                 seed=args.seed or 0,
                 verify_images=verify_images,
-                subpixel=args.deconv == "subpixel",
+                deconv=deconv,
             )
             sys.stdout.write(format_cases(report.cases) + "\n")
             if args.quantize:

@@ -46,6 +46,7 @@ from tqdm import tqdm
 
 from export.errors import ExportError
 from export.frames import packaged_verify_frame, read_rgb
+from export.options import Deconv
 from export.wrapper import DisparityGraph, UncertaintyGraph
 from model.atomic import atomic_path
 from model.checkpoint import CheckpointError, load_checkpoint, read_checkpoint
@@ -206,7 +207,7 @@ def checkpoint_network(checkpoint: Path) -> tuple[MonoResMatch, NetworkSource]:
 
 
 def build_metadata(
-    source: NetworkSource, net_size: tuple[int, int], flip: bool, opset: int
+    source: NetworkSource, net_size: tuple[int, int], flip: bool, opset: int, deconv: Deconv = "transposed"
 ) -> dict[str, str]:
     """The `mrm.*` metadata_props (all strings) of `service.contract`."""
     return {
@@ -220,6 +221,7 @@ def build_metadata(
         contract.META_TRAIN_FOCAL_RATIO: repr(source.train_focal_ratio),
         contract.META_OPSET: str(opset),
         contract.META_SOURCE: source.description,
+        contract.META_DECONV: deconv,
     }
 
 
@@ -458,15 +460,16 @@ def _check_cases(cases: tuple[VerificationCase, ...]) -> None:
 
 
 def _exported_graph(
-    graph: DisparityGraph | UncertaintyGraph, subpixel: bool
+    graph: DisparityGraph | UncertaintyGraph, deconv: Deconv
 ) -> DisparityGraph | UncertaintyGraph:
-    """The module that is exported: `graph` itself, or the same graph around a copy of its network with
-    sub-pixel deconvolutions."""
-    if not subpixel:
+    """The module that is exported: `graph` itself (`transposed`), or the same graph around a copy of its
+    network with sub-pixel or polyphase deconvolutions."""
+    if deconv == "transposed":
         return graph
+    from export.polyphase import polyphase_network
     from export.subpixel import subpixel_network
 
-    network = subpixel_network(graph.network)
+    network = (subpixel_network if deconv == "subpixel" else polyphase_network)(graph.network)
     if isinstance(graph, UncertaintyGraph):
         return UncertaintyGraph(network, graph.net_size).eval()
     return DisparityGraph(network, graph.net_size, graph.flip).eval()
@@ -482,7 +485,7 @@ def export_model(
     seed: int = 0,
     verify_images: Sequence[Path] | None = None,
     extra_metadata: Mapping[str, str] | None = None,
-    subpixel: bool = False,
+    deconv: Deconv = "transposed",
 ) -> ExportReport:
     """Export, check and verify; the model appears at `output` only if everything passed.
 
@@ -491,8 +494,9 @@ def export_model(
     `verify_images` (each at its own size) or, by default, `default_verification_images` (three sizes);
     every case must have max |diff| <= ABS_TOL_PX and max |diff| / max |disparity| <= REL_TOL.
     `extra_metadata` adds `mrm.*` keys of the caller's (e.g. `mrm.source_sha256`, the archive the weights came
-    from); it may not replace a key the export writes itself. `subpixel=True` exports the deconvolutions as
-    sub-pixel convolutions (`export.subpixel`), verified against the unconverted network.
+    from); it may not replace a key the export writes itself. `deconv` (`export.options.DECONV_FORMS`) is how the deconvolutions
+    are written: `ConvTranspose`, sub-pixel (`export.subpixel`) or polyphase (`export.polyphase`)
+    convolutions, each verified against the unconverted network.
     Raises `CheckpointError` (bad checkpoint), `VerificationError` (mismatch, with the figures) or `ExportError`.
     """
     output = Path(output)
@@ -509,11 +513,11 @@ def export_model(
     graph = (
         UncertaintyGraph(network, net_size) if flip else DisparityGraph(network, net_size, flip=False)
     ).eval()
-    metadata = build_metadata(source, net_size, flip, opset)
+    metadata = build_metadata(source, net_size, flip, opset, deconv)
     metadata.update(_checked_extra_metadata(extra_metadata or {}, metadata))
     with atomic_path(output, suffix=".tmp.onnx") as tmp:
         log.info("[2/4] exporting with %s, opset %d, net size %dx%d", EXPORTER, opset, *net_size)
-        export_onnx(_exported_graph(graph, subpixel), tmp, opset)
+        export_onnx(_exported_graph(graph, deconv), tmp, opset)
         log.info("[3/4] tidying, writing metadata, onnx.checker, the service's contract")
         finalize_model(tmp, metadata)
         check_contract(tmp)

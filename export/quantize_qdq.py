@@ -2,13 +2,15 @@
 
 For CPUs where the OpenVINO EP does not run (the plugin offers no device on AMD CPUs, `service.engine.openvino`),
 so the NNCF route of `export.quantize` cannot be served. Route: `onnxruntime.quantization.quantize_static` in QDQ
-format on the convolutions only (onnxruntime fuses each into a `QLinearConv`; the deconvolutions, warps and
-correlation stay fp32), per-channel symmetric int8 weights with `reduce_range` (7 bits), uint8 activations,
+format on the convolutions only (onnxruntime fuses each into a `QLinearConv`; the warps and correlation stay fp32),
+per-channel symmetric int8 weights with `reduce_range` (7 bits), uint8 activations,
 MinMax calibration on real frames (each at its own size). Why 7-bit weights: without VNNI the u8 x s8 pairs are
 summed in a saturating 16-bit intermediate (`service.engine.cpu`); 7-bit weights keep every pair in range, as
 NNCF's `overflow_fix=enable` does, so the model is recorded with that value and is served on every CPU class.
-Why the convolutions only: they are the FLOPs; quantizing the Relus and the deconvolutions as well took the same
-time (docs/benchmarks.md).
+Why the convolutions only: they are the FLOPs; quantizing the Relus, the Adds or a `ConvTranspose` as well took
+the same time or longer (docs/benchmarks.md). The deconvolutions are quantized when the fp32 export wrote them
+as polyphase convolutions (`export.polyphase`, what `mrm-export --deconv auto` does for this backend); a
+`ConvTranspose` runs in fp32 on the CPU EP.
 
 Checks as `export.quantize`: the file passes the service's contract on the CPU EP, and the int8 disparity on the
 held-out images against the fp32 graph on the CPU EP must have a mean relative error of at most `max_rel_error`,

@@ -553,6 +553,8 @@ def fetch_model(
     missing / extra / mis-shaped variables), `export.onnx_export.ExportError` and `ImportError` (no TensorFlow).
     """
     from export.onnx_export import export_model
+    from export.options import resolve_deconv
+    from export.quantize import resolve_backend
     from model.tf_import.importer import write_imported_checkpoint
 
     cache = cache_root()
@@ -584,6 +586,7 @@ def fetch_model(
                 flip=flip,
                 verify_images=verify_images,
                 extra_metadata={META_SOURCE_SHA256: artefact.sha256},
+                deconv=resolve_deconv("auto", resolve_backend("auto") if int8 else None),
             )
             if int8:  # NNCF where the OpenVINO EP runs, onnxruntime's QDQ elsewhere
                 from export.quantize import quantize_int8

@@ -50,6 +50,7 @@ META_TRAIN_BASELINE_M = "mrm.train_baseline_m"  # stereo baseline of the trainin
 META_TRAIN_FOCAL_RATIO = "mrm.train_focal_ratio"  # focal length / image width of the training data
 META_OPSET = "mrm.opset"
 META_SOURCE = "mrm.source"
+META_DECONV = "mrm.deconv"  # how the export wrote the deconvolutions: transposed, subpixel, polyphase
 META_QUANTIZATION = "mrm.quantization"
 # int8 only (`export.quantize`): how it was quantized and where its error against fp32 was measured
 META_INT8_CPU_CLASS = "mrm.int8_cpu_class"  # `service.engine.cpu.cpu_class` of the exporting machine

@@ -213,9 +213,10 @@ def _candidates(provider: Provider) -> list[str]:
     return [name]
 
 
-def _create(
-    path: Path, provider: str, threads: int, precision: str, config: SessionConfig
-) -> ort.InferenceSession:
+def session_options(threads: int, config: SessionConfig) -> ort.SessionOptions:
+    """The served session's onnxruntime options: `threads` intra-op threads, sequential, every graph
+    optimisation, no memory pattern, `config.session_config`'s entries. Why public: the profiler
+    (`benchmarks.profile`) adds onnxruntime's profiling to exactly these."""
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
@@ -226,6 +227,13 @@ def _create(
     options.enable_mem_pattern = False
     for key, value in config.session_config.items():
         options.add_session_config_entry(key, value)
+    return options
+
+
+def _create(
+    path: Path, provider: str, threads: int, precision: str, config: SessionConfig
+) -> ort.InferenceSession:
+    options = session_options(threads, config)
     if provider == OPENVINO_EP:
         add_openvino(options, _openvino_options(threads, precision, config))
         session = ort.InferenceSession(str(path), sess_options=options)

@@ -1,6 +1,6 @@
 """`export.subpixel`: a deconvolution as a 3x3 conv + pixel_shuffle equals it to float rounding, layer by layer
 (random weights and biases, odd and even sizes, both kernels of the network) and through the whole network; an
-export with `subpixel=True` has no ConvTranspose left and passes the export's own verification."""
+export with `deconv="subpixel"` has no ConvTranspose left and passes the export's own verification."""
 
 from __future__ import annotations
 
@@ -58,7 +58,7 @@ def test_subpixel_export_has_no_convtranspose_and_verifies(tmp_path: Path) -> No
         checkpoint=checkpoint,
         net_size=(64, 128),
         verify_images=[KITTI_LEFT],
-        subpixel=True,
+        deconv="subpixel",
     )
     ops = {node.op_type for node in onnx.load(str(report.output)).graph.node}
     assert "DepthToSpace" in ops and "ConvTranspose" not in ops
