@@ -280,14 +280,17 @@ def finalize_model(path: Path, metadata: Mapping[str, str]) -> None:
 
 
 def _tidy_graph(model: Any) -> None:
-    """In place: drop trailing empty optional inputs (lets onnxruntime fold the TF-'SAME' Pads into the Convs),
-    and replace `Identity(initializer)` nodes by a copy of the initializer. The exporter deduplicates equal
-    initializers through Identity nodes (all the zero biases of a fresh network share one); quantization needs
-    each Conv's bias to be an initializer of its own."""
+    """In place: drop trailing empty optional inputs, fold the TF-'SAME' Pads into their Convs
+    (`export.fold_pads`), and replace `Identity(initializer)` nodes by a copy of the initializer. The exporter
+    deduplicates equal initializers through Identity nodes (all the zero biases of a fresh network share one);
+    quantization needs each Conv's bias to be an initializer of its own."""
+    from export.fold_pads import fold_pads_into_convs
+
     graph = model.graph
     for node in graph.node:
         while node.input and node.input[-1] == "":
             node.input.pop()
+    fold_pads_into_convs(graph)
     initializers = {tensor.name: tensor for tensor in graph.initializer}
     aliases = [n for n in graph.node if n.op_type == "Identity" and n.input[0] in initializers]
     outputs = {value.name for value in graph.output}

@@ -100,7 +100,14 @@ def test_export_writes_a_verified_model_with_dynamic_uint8_interface(trained_exp
     assert [d.dim_param for d in disparity.type.tensor_type.shape.dim] == ["N", "H", "W"]
     assert [d.dim_param for d in uncertainty.type.tensor_type.shape.dim] == ["N", "H", "W"]
     assert not any(n.op_type == "Pad" and n.input[-1] == "" for n in model.graph.node)
+    padded = {n.output[0] for n in model.graph.node if n.op_type == "Pad"}
+    assert not any(n.op_type == "Conv" and n.input[0] in padded for n in model.graph.node)  # export.fold_pads
+    assert sum(n.op_type == "Conv" and _pads(n)[0] != _pads(n)[2] for n in model.graph.node) >= 8  # stride 2
     assert not list(report.output.parent.glob(".*tmp*"))  # no temporary files left behind
+
+
+def _pads(node: onnx.NodeProto) -> list[int]:
+    return next((list(a.ints) for a in node.attribute if a.name == "pads"), [0, 0, 0, 0])
 
 
 def test_metadata_of_a_checkpoint_export(trained_export) -> None:
@@ -115,6 +122,9 @@ def test_metadata_of_a_checkpoint_export(trained_export) -> None:
     assert float(meta["mrm.train_baseline_m"]) == 0.3  # from the checkpoint's train_config
     assert float(meta["mrm.train_focal_ratio"]) == 0.8
     assert meta["mrm.opset"] == "17"
+    assert (
+        meta["mrm.deconv"] == "transposed"
+    )  # export_model's default; the CLI's auto: tests/export/test_polyphase.py
     assert dict(report.metadata) == meta
 
 
