@@ -12,8 +12,8 @@ between rows and columns (output row s*q + ry). The same sums in another order: 
 Why: the same multiply-adds as the deconvolution (s * s phases x 4 taps = k * k), unlike the sub-pixel
 formulation's 3x3 convolution (2.25x), all of them in plain convolutions, which onnxruntime's CPU EP runs in
 its NCHWc kernels and its QDQ int8 route fuses into `QLinearConv`; the CPU EP runs `ConvTranspose` in fp32
-only. The interleave is two stacks (`Unsqueeze` + `Concat`), not `DepthToSpace`, whose 6-D transpose the CPU
-EP runs at about a third of their speed. ReLU before the interleave is the same function (a permutation
+only. The interleave is two stacks (`Unsqueeze` + `Concat`), not `Concat` + `DepthToSpace` (a 6-D transpose),
+which took the CPU EP about three times as long. ReLU before the interleave is the same function (a permutation
 commutes with it). On OpenVINO the transposed form is faster: `export.options.resolve_deconv` picks per
 runtime, docs/export.md#polyphase-deconvolutions has the figures.
 """
