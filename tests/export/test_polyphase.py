@@ -96,13 +96,15 @@ def test_polyphase_export_has_plain_convolutions_and_verifies(polyphase_export) 
     model = onnx.load(str(polyphase_export.output))
     ops = {node.op_type for node in model.graph.node}
     assert "ConvTranspose" not in ops and "DepthToSpace" not in ops
-    asymmetric = [
-        node
+    phases = [
+        {a.name: list(a.ints) for a in node.attribute}
         for node in model.graph.node
         if node.op_type == "Conv"
-        and any(a.name == "pads" and a.ints[0] != a.ints[2] for a in node.attribute)  # top != bottom
+        and any(a.name == "kernel_shape" and list(a.ints) == [2, 2] for a in node.attribute)
     ]
-    assert len(asymmetric) == PHASES  # every phase pads one side only, in both directions
+    assert len(phases) == PHASES
+    # every phase pads one side only, in both directions (top != bottom, left != right)
+    assert all(p["pads"][0] != p["pads"][2] and p["pads"][1] != p["pads"][3] for p in phases)
     assert {p.key: p.value for p in model.metadata_props}[META_DECONV] == "polyphase"
     cases = polyphase_export.cases
     assert cases and all(case.passed for case in cases)
