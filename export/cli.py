@@ -105,8 +105,8 @@ def build_parser() -> OneLineArgumentParser:
         "--int8-overflow-fix",
         choices=["auto", "enable", "first_layer", "disable"],
         default=None,
-        help="NNCF overflow_fix (7-bit weights, for CPUs without VNNI) on every layer, the first, none; "
-        "auto (default): first_layer where this CPU has VNNI or AMX, else enable",
+        help="7-bit weights (for CPUs without VNNI) on every layer, the first (nncf only), none; auto "
+        "(default): where this CPU has VNNI or AMX first_layer (nncf) or disable (onnxruntime), else enable",
     )
     parser.add_argument(
         "--int8-backend",

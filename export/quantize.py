@@ -50,7 +50,7 @@ from service.contract import (
     OPENVINO_EP,
     OUTPUT_NAME,
 )
-from service.engine.cpu import EXACT_INT8_CLASSES, OVERFLOW_FIX_ALL, cpu_class, cpu_flags
+from service.engine.cpu import EXACT_INT8_CLASSES, cpu_class, cpu_flags
 
 log = logging.getLogger(__name__)
 
@@ -303,9 +303,9 @@ def quantize_int8(
     overflow_fix: str = DEFAULT_OVERFLOW_FIX,
     backend: str = "auto",
 ) -> QuantizationReport:
-    """The int8 model of `fp32_model` by `backend` (`resolve_backend`): `quantize_model` (NNCF, `overflow_fix`)
-    or `export.quantize_qdq.quantize_qdq` (always 7-bit weights); the same checks, ExportError (one line,
-    nothing written) on failure."""
+    """The int8 model of `fp32_model` by `backend` (`resolve_backend`): `quantize_model` (NNCF) or
+    `export.quantize_qdq.quantize_qdq`, each with `overflow_fix` resolved its own way; the same checks,
+    ExportError (one line, nothing written) on failure."""
     if resolve_backend(backend) == "nncf":
         return quantize_model(
             fp32_model,
@@ -315,12 +315,15 @@ def quantize_int8(
             max_rel_error=max_rel_error,
             overflow_fix=overflow_fix,
         )
-    if overflow_fix not in (AUTO_OVERFLOW_FIX, OVERFLOW_FIX_ALL):
-        raise ExportError(f"onnxruntime's int8 always has 7-bit weights (overflow_fix {OVERFLOW_FIX_ALL})")
     from export.quantize_qdq import quantize_qdq
 
     return quantize_qdq(
-        fp32_model, output, calibration_images, evaluation_images, max_rel_error=max_rel_error
+        fp32_model,
+        output,
+        calibration_images,
+        evaluation_images,
+        max_rel_error=max_rel_error,
+        overflow_fix=overflow_fix,
     )
 
 

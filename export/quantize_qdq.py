@@ -3,10 +3,14 @@
 For CPUs where the OpenVINO EP does not run (the plugin offers no device on AMD CPUs, `service.engine.openvino`),
 so the NNCF route of `export.quantize` cannot be served. Route: `onnxruntime.quantization.quantize_static` in QDQ
 format on the convolutions only (onnxruntime fuses each into a `QLinearConv`; the warps and correlation stay fp32),
-per-channel symmetric int8 weights with `reduce_range` (7 bits), uint8 activations,
-MinMax calibration on real frames (each at its own size). Why 7-bit weights: without VNNI the u8 x s8 pairs are
-summed in a saturating 16-bit intermediate (`service.engine.cpu`); 7-bit weights keep every pair in range, as
-NNCF's `overflow_fix=enable` does, so the model is recorded with that value and is served on every CPU class.
+per-channel symmetric int8 weights, uint8 activations, MinMax calibration on real frames (each at its own size).
+The weights have 7 bits (`reduce_range`, recorded as overflow_fix `enable`) or 8 (`disable`); `auto` takes 8 where
+this CPU has exact int8 dot products (VNNI, AMX) and 7 elsewhere (`resolve_qdq_overflow_fix`). Why: without VNNI
+onnxruntime, like oneDNN, sums the u8 x s8 pairs in a saturating 16-bit intermediate (`service.engine.cpu`, and
+`quantize_static`'s own docstring); 7-bit weights keep every pair in range, as NNCF's `overflow_fix=enable` does,
+so such a model is served on every CPU class, while 8-bit ones, a quarter of the error on a VNNI CPU
+(docs/export.md), are refused by the service on a CPU without VNNI. NNCF's `first_layer` has no counterpart:
+`quantize_static` quantizes every layer alike.
 Why the convolutions only: they are the FLOPs; quantizing the Relus, the Adds or a `ConvTranspose` as well took
 the same time or longer (docs/benchmarks.md). The deconvolutions are quantized when the fp32 export wrote them
 as polyphase convolutions (`export.polyphase`, what `mrm-export --deconv auto` does for this backend); a
@@ -31,6 +35,7 @@ import numpy as np
 
 from export.onnx_export import ExportError, check_contract, read_rgb
 from export.quantize import (
+    AUTO_OVERFLOW_FIX,
     MAX_REL_ERROR,
     QuantizationReport,
     check_error,
@@ -39,15 +44,35 @@ from export.quantize import (
     measure,
 )
 from service.contract import CPU_EP, INPUT_NAME, META_INT8_PRESET, META_QUANTIZATION
-from service.engine.cpu import OVERFLOW_FIX_ALL
+from service.engine.cpu import EXACT_INT8_CLASSES, OVERFLOW_FIX_ALL, cpu_class, cpu_flags
 
 log = logging.getLogger(__name__)
 
-QDQ_TAG = "int8 onnxruntime QDQ (convolutions; per-channel 7-bit weights, uint8 activations, MinMax)"
+#: The overflow_fix values this backend takes (module docstring), 7-bit weights first.
+QDQ_OVERFLOW_FIXES = (OVERFLOW_FIX_ALL, "disable")
 #: `mrm.int8_preset` of a QDQ model.
 QDQ_PRESET = "onnxruntime-qdq-minmax"
 #: The operators quantized (module docstring).
 QUANTIZED_OPS = ("Conv",)
+
+
+def qdq_tag(overflow_fix: str) -> str:
+    """`mrm.quantization` of a QDQ model quantized with `overflow_fix` (one of QDQ_OVERFLOW_FIXES)."""
+    bits = 7 if overflow_fix == OVERFLOW_FIX_ALL else 8
+    return f"int8 onnxruntime QDQ (convolutions; per-channel {bits}-bit weights, uint8 activations, MinMax)"
+
+
+def resolve_qdq_overflow_fix(overflow_fix: str, cpu: str) -> str:
+    """`overflow_fix` for this backend with `auto` resolved for the CPU class `cpu` (module docstring);
+    ExportError (one line) for `first_layer` or an unknown value."""
+    if overflow_fix == AUTO_OVERFLOW_FIX:
+        return "disable" if cpu in EXACT_INT8_CLASSES else OVERFLOW_FIX_ALL
+    if overflow_fix not in QDQ_OVERFLOW_FIXES:
+        raise ExportError(
+            f"onnxruntime's int8 quantizes every layer alike: overflow_fix must be {AUTO_OVERFLOW_FIX}, "
+            f"{OVERFLOW_FIX_ALL} (7-bit weights) or disable (8-bit), not {overflow_fix}"
+        )
+    return overflow_fix
 
 
 class _Frames:
@@ -66,8 +91,9 @@ def _not_the_preprocessing_hint(record: logging.LogRecord) -> bool:
     return "pre-processing before quantization" not in record.getMessage()
 
 
-def _write_qdq(fp32_model: Path, target: Path, calibration_images: Sequence[Path]) -> int:
-    """The QDQ model of `fp32_model` at `target`; the number of its QuantizeLinear nodes."""
+def _write_qdq(fp32_model: Path, target: Path, calibration_images: Sequence[Path], overflow_fix: str) -> int:
+    """The QDQ model of `fp32_model` at `target` with `overflow_fix` (one of QDQ_OVERFLOW_FIXES); the number of
+    its QuantizeLinear nodes."""
     import onnx
 
     log.info("quantize: onnxruntime QDQ calibration on %d images", len(calibration_images))
@@ -75,15 +101,16 @@ def _write_qdq(fp32_model: Path, target: Path, calibration_images: Sequence[Path
     root = logging.getLogger()
     root.addFilter(_not_the_preprocessing_hint)
     try:
-        _quantize_static(fp32_model, target, reader)
+        _quantize_static(fp32_model, target, reader, reduce_range=overflow_fix == OVERFLOW_FIX_ALL)
     finally:
         root.removeFilter(_not_the_preprocessing_hint)
     graph = onnx.load(str(target), load_external_data=False).graph
     return sum(1 for node in graph.node if node.op_type == "QuantizeLinear")
 
 
-def _quantize_static(fp32_model: Path, target: Path, reader: Any) -> None:
-    """onnxruntime's static quantization with the settings of the module docstring."""
+def _quantize_static(fp32_model: Path, target: Path, reader: Any, *, reduce_range: bool) -> None:
+    """onnxruntime's static quantization with the settings of the module docstring (7-bit weights where
+    `reduce_range`)."""
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
     quantize_static(
@@ -93,7 +120,7 @@ def _quantize_static(fp32_model: Path, target: Path, reader: Any) -> None:
         quant_format=QuantFormat.QDQ,
         op_types_to_quantize=list(QUANTIZED_OPS),
         per_channel=True,
-        reduce_range=True,
+        reduce_range=reduce_range,
         activation_type=QuantType.QUInt8,
         weight_type=QuantType.QInt8,
         calibrate_method=CalibrationMethod.MinMax,
@@ -105,7 +132,11 @@ def _record(path: Path, report: QuantizationReport) -> None:
     import onnx
 
     model = onnx.load(str(path))
-    metadata = {**int8_metadata(report), META_INT8_PRESET: QDQ_PRESET, META_QUANTIZATION: QDQ_TAG}
+    metadata = {
+        **int8_metadata(report),
+        META_INT8_PRESET: QDQ_PRESET,
+        META_QUANTIZATION: qdq_tag(report.overflow_fix),
+    }
     for key, value in metadata.items():
         model.metadata_props.add(key=key, value=value)
     onnx.save(model, str(path))
@@ -118,15 +149,18 @@ def quantize_qdq(
     evaluation_images: Sequence[Path] | None = None,
     *,
     max_rel_error: float = MAX_REL_ERROR,
+    overflow_fix: str = AUTO_OVERFLOW_FIX,
 ) -> QuantizationReport:
-    """Write the QDQ int8 model of `fp32_model` to `output` and measure it (module docstring). Defaults and
-    errors as `export.quantize.quantize_model`; `ExportError` (one line, nothing written) on failure."""
+    """Write the QDQ int8 model of `fp32_model` to `output` with `overflow_fix` (`resolve_qdq_overflow_fix`)
+    and measure it (module docstring). Defaults and errors as `export.quantize.quantize_model`; `ExportError`
+    (one line, nothing written) on failure."""
+    overflow_fix = resolve_qdq_overflow_fix(overflow_fix, cpu_class(cpu_flags()))
     calibration_images, evaluation_images = default_images(calibration_images, evaluation_images)
     output = Path(output)
     with tempfile.TemporaryDirectory(prefix=".mrm-int8-", dir=output.resolve().parent) as folder:
         tmp = Path(folder) / output.name
         try:
-            quantize_nodes = _write_qdq(Path(fp32_model), tmp, calibration_images)
+            quantize_nodes = _write_qdq(Path(fp32_model), tmp, calibration_images, overflow_fix)
             check_contract(tmp, CPU_EP)
             report = measure(
                 Path(fp32_model),
@@ -136,7 +170,7 @@ def quantize_qdq(
                 output=output,
                 calibration_images=len(calibration_images),
                 nodes=quantize_nodes,
-                overflow_fix=OVERFLOW_FIX_ALL,
+                overflow_fix=overflow_fix,
                 backend="onnxruntime",
             )
             check_error(report.mean_rel_error, max_rel_error, len(evaluation_images))

@@ -2,10 +2,11 @@
 
 Classes (`cpu_class`), best first: `amx` (AMX-INT8 tiles), `avx512_vnni`, `avx_vnni` (VNNI on 256-bit
 registers), `avx512` (AVX-512BW, no VNNI), `avx2`, `other`. The first three multiply u8 x s8 into int32
-exactly; without VNNI (`avx512`, `avx2`) oneDNN, under OpenVINO's CPU plugin, sums pairs of u8 x s8 products in
-a saturating 16-bit intermediate (`vpmaddubsw`), so the same int8 model answers differently there, worse where
-activations and weights are large (docs/export.md has the figures). NNCF's `overflow_fix=enable` (7-bit weights:
-a pair of products fits 16 bits) removes that difference.
+exactly; without VNNI (`avx512`, `avx2`) oneDNN, under OpenVINO's CPU plugin, and onnxruntime's CPU EP sum pairs
+of u8 x s8 products in a saturating 16-bit intermediate (`vpmaddubsw`), so the same int8 model answers differently
+there, worse where activations and weights are large (docs/export.md has the figures). 7-bit weights on every
+layer (NNCF's `overflow_fix=enable`, onnxruntime's `reduce_range`: a pair of products fits 16 bits) remove that
+difference.
 
 `int8_check` compares the class an int8 export was measured on (`mrm.int8_cpu_class`) with this CPU's; the
 session refuses the one case in which the model's accuracy is known to be worse here (`Int8Check.refused`).

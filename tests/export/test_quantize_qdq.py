@@ -1,5 +1,6 @@
 """`mrm-export --quantize int8 --int8-backend onnxruntime` (export/quantize_qdq.py): one QDQ file that the
-service serves on the CPU EP, within the 1 % bar on held-out frames; where `auto` picks it; what it refuses."""
+service serves on the CPU EP, within the 1 % bar on held-out frames; where `auto` picks it; its 7- or 8-bit
+weights; what it refuses."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ import torch
 from export.cli import main
 from export.onnx_export import read_rgb
 from export.quantize import ExportError, relative_errors, resolve_backend
-from export.quantize_qdq import QDQ_PRESET, QDQ_TAG
+from export.quantize_qdq import QDQ_PRESET, qdq_tag, resolve_qdq_overflow_fix
 from export.wrapper import DisparityGraph
 from model.checkpoint import load_checkpoint
 from service.contract import CPU_EP
@@ -64,8 +65,9 @@ def test_the_qdq_export_is_one_file_with_its_measurements(qdq) -> None:
     ops = {node.op_type for node in model.graph.node}
     assert {"QuantizeLinear", "DequantizeLinear", "Conv"} <= ops and "EPContext" not in ops
     meta = {p.key: p.value for p in model.metadata_props}
-    assert meta["mrm.quantization"] == QDQ_TAG and meta["mrm.int8_preset"] == QDQ_PRESET
-    assert meta["mrm.int8_cpu_class"] == cpu_class(cpu_flags()) and meta["mrm.int8_overflow_fix"] == "enable"
+    fix = resolve_qdq_overflow_fix("auto", cpu_class(cpu_flags()))
+    assert meta["mrm.quantization"] == qdq_tag(fix) and meta["mrm.int8_preset"] == QDQ_PRESET
+    assert meta["mrm.int8_cpu_class"] == cpu_class(cpu_flags()) and meta["mrm.int8_overflow_fix"] == fix
     mean, worst = float(meta["mrm.int8_mean_rel_error"]), float(meta["mrm.int8_worst_frame_rel_error"])
     assert 0 < mean <= worst and mean <= 0.01
     assert "int8: onnxruntime QDQ" in printed and f"mean rel error {mean:.3e}" in printed
@@ -101,9 +103,47 @@ def test_auto_is_nncf_exactly_where_openvino_runs() -> None:
         resolve_backend("tensorrt")
 
 
-def test_the_qdq_backend_takes_no_other_overflow_fix(tmp_path: Path, capsys) -> None:
+def test_the_qdq_backend_refuses_first_layer(tmp_path: Path, capsys) -> None:
     output = tmp_path / "m.onnx"
-    assert main([*_random_int8(output), "--int8-overflow-fix", "disable"]) == 1
+    assert main([*_random_int8(output), "--int8-overflow-fix", "first_layer"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1] == "mrm-export: error: onnxruntime's int8 always has 7-bit weights (overflow_fix enable)"
+    assert err[-1] == (
+        "mrm-export: error: onnxruntime's int8 quantizes every layer alike: overflow_fix must be auto, "
+        "enable (7-bit weights) or disable (8-bit), not first_layer"
+    )
     assert not output.exists()
+
+
+def test_auto_has_8_bit_weights_exactly_with_exact_int8_dot_products() -> None:
+    exact, saturating = ("amx", "avx512_vnni", "avx_vnni"), ("avx512", "avx2", "other")
+    assert [resolve_qdq_overflow_fix("auto", cpu) for cpu in exact] == ["disable"] * 3
+    assert [resolve_qdq_overflow_fix("auto", cpu) for cpu in saturating] == ["enable"] * 3
+    assert resolve_qdq_overflow_fix("enable", "amx") == "enable"
+    assert resolve_qdq_overflow_fix("disable", "avx2") == "disable"
+
+
+def _weight_levels(model: onnx.ModelProto) -> int:
+    """The largest |q| of the per-channel int8 weights (the int8 initializers dequantized along an axis; the
+    int32 biases are too)."""
+    per_channel = {
+        node.input[0]
+        for node in model.graph.node
+        if node.op_type == "DequantizeLinear" and any(a.name == "axis" for a in node.attribute)
+    }
+    arrays = [onnx.numpy_helper.to_array(t) for t in model.graph.initializer if t.name in per_channel]
+    tensors = [array for array in arrays if array.dtype == np.int8]
+    assert tensors
+    return max(int(np.abs(t.astype(np.int32)).max()) for t in tensors)
+
+
+@pytest.mark.parametrize(("fix", "levels", "bits"), [("enable", 64, 7), ("disable", 127, 8)])
+def test_overflow_fix_sets_the_weights_width(tmp_path: Path, fix: str, levels: int, bits: int) -> None:
+    output = tmp_path / "m.onnx"
+    # the random network's ~0.01 px disparities miss the 1 % bar: this test is about the weights
+    assert main([*_random_int8(output), "--int8-overflow-fix", fix, "--max-int8-error", "1"]) == 0
+    model = onnx.load(str(output))
+    assert (
+        _weight_levels(model) == levels
+    )  # symmetric MinMax: each channel's largest weight on the last level
+    meta = {p.key: p.value for p in model.metadata_props}
+    assert meta["mrm.int8_overflow_fix"] == fix and f"{bits}-bit weights" in meta["mrm.quantization"]

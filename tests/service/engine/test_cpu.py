@@ -50,6 +50,8 @@ def test_model_name_and_description_from_cpuinfo(tmp_path: Path) -> None:
         ("amx", "first_layer", CASCADE_LAKE, "equivalent"),  # exact int8 dot products on both
         ("amx", "first_layer", SKYLAKE, "worse"),  # measured exact, saturating 16-bit sums here
         ("amx", "disable", frozenset({"avx2"}), "worse"),
+        ("avx512_vnni", "disable", frozenset({"avx2"}), "worse"),  # an 8-bit QDQ model on an AVX2 CPU
+        ("avx512_vnni", "enable", frozenset({"avx2"}), "equivalent"),  # a 7-bit one
         ("amx", "enable", SKYLAKE, "equivalent"),  # 7-bit weights: the 16-bit sums cannot saturate
         ("avx512", "first_layer", AMX, "equivalent"),  # measured on the worse class
         (None, "first_layer", AMX, "unrecorded"),
