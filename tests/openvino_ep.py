@@ -17,6 +17,7 @@ import pytest
 from service.contract import CPU_EP, OPENVINO_EP
 from service.engine.cpu import cpu_model_name, cpu_vendor
 from service.engine.openvino import INTEL_VENDOR
+from service.engine.session import resolve_precision
 
 #: Whether the OpenVINO EP must run on this machine.
 OPENVINO_EXPECTED = (
@@ -24,6 +25,9 @@ OPENVINO_EXPECTED = (
 )
 #: The provider the service's `auto` runs a float model on here.
 SERVED_PROVIDER = OPENVINO_EP if OPENVINO_EXPECTED else CPU_EP
+#: The precision the service reports for a float model here: OpenVINO's hint (bf16 where the CPU has it), or f32
+#: on the CPU EP, which has no bf16 kernels (an AMD CPU with AVX512-BF16 included).
+SERVED_PRECISION = resolve_precision("auto") if OPENVINO_EXPECTED else "f32"
 #: Skips a test of the OpenVINO path where the plugin cannot offer a device.
 requires_openvino = pytest.mark.skipif(
     not OPENVINO_EXPECTED,

@@ -22,9 +22,8 @@ import httpx
 import pytest
 from PIL import Image
 
-from service.engine.session import resolve_precision
 from tests.conftest import KITTI_LEFT, REPO
-from tests.openvino_ep import SERVED_PROVIDER
+from tests.openvino_ep import SERVED_PRECISION, SERVED_PROVIDER
 from tests.service.conftest import free_port
 
 #: The team's buildah stand-in for a Docker engine (the only thing a test may take from beside the clone).
@@ -280,7 +279,7 @@ def test_image_runs_non_root_and_serves_a_16_bit_png_of_the_right_size(engine: E
         assert png.mode == "I;16" and png.size == (1242, 375)
         info = httpx.get(f"{base_url}/v1/model", timeout=10).json()
         assert info["provider"] == SERVED_PROVIDER  # the image ships the fast path (OpenVINO on Intel CPUs)
-        assert info["precision"] == resolve_precision("auto")  # bf16 on AMX, f32 without bf16 or OpenVINO
+        assert info["precision"] == SERVED_PRECISION  # bf16 on AMX, f32 without bf16 or OpenVINO
     finally:
         engine.stop(running)
 
