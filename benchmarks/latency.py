@@ -33,8 +33,9 @@ The error of a configuration is mean |d - d_ref| / mean |d_ref| against `cpu-fp3
 the largest thread count ("mean relative"), with the largest |d - d_ref| in px beside it.
 
 Every engine configuration runs the served session (`service.engine.session.open_exact` through
-`benchmarks.harness.open_engine`: the service's session options and per-run arena shrink) and its `predict`;
-each row names what it timed: provider and precision (the configuration's name), threads and streams.
+`benchmarks.harness.open_engine`: the service's session options and arena policy, `release_after_pixels`) and
+its `predict`; each row names what it timed: provider and precision (the configuration's name), threads and
+streams.
 
 The 1-minute load average and the share of the cores the process got while timing (its CPU time / (wall time x
 threads)) are reported with each figure, so that figures taken on a contended machine can be told apart.

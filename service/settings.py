@@ -19,6 +19,9 @@ Precision = Literal["auto", "bf16", "f32"]
 LogFormat = Literal["text", "json"]
 
 MIB = 1024 * 1024
+#: Default of `release_after_pixels`: images below it (every image the network size covers) leave the CPU
+#: arena at its working set, so the next run allocates nothing new.
+RELEASE_AFTER_PIXELS = 4_000_000
 
 
 class Settings(BaseSettings):
@@ -77,6 +80,14 @@ class Settings(BaseSettings):
     max_pixels: Annotated[
         int, Field(gt=0, description="largest accepted image, width x height, read from its header")
     ] = 12_000_000
+    release_after_pixels: Annotated[
+        int,
+        Field(
+            ge=0,
+            description="after an image of at least this many pixels, the CPU provider's arena is shrunk and the "
+            "heap trimmed; 0 = after every image (the least idle memory, slower: docs/reliability.md)",
+        ),
+    ] = RELEASE_AFTER_PIXELS
     max_output_bytes: Annotated[
         int,
         Field(gt=0, description="largest npy or json answer, bytes (413 past it; PNG answers are smaller)"),

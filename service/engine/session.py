@@ -42,7 +42,7 @@ from service.contract import (
 from service.engine.cpu import Int8Check, cpu_flags, model_int8_check
 from service.engine.openvino import add_openvino, available_providers, provider_options, unavailable_reason
 from service.errors import ModelLoadError
-from service.settings import Precision, Provider
+from service.settings import RELEASE_AFTER_PIXELS, Precision, Provider
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +77,8 @@ class SessionConfig:
     cache_dir: Path | None = None
     #: OpenVINO inference streams: 1 for latency; N to serve N concurrent `predict` calls in parallel
     streams: int = 1
+    #: runs on at least this many pixels (N x H x W) shrink the CPU arena afterwards (`DepthSession`)
+    release_after_pixels: int = RELEASE_AFTER_PIXELS
 
 
 def available_cores() -> int:
@@ -116,6 +118,7 @@ class DepthSession:
         threads: int,
         precision: str,
         int8: Int8Check | None = None,
+        release_after_pixels: int = RELEASE_AFTER_PIXELS,
     ) -> None:
         self._session = session
         self.info = info
@@ -130,10 +133,16 @@ class DepthSession:
         self.precision = f"int8+{hint}" if META_QUANTIZATION in info.metadata else hint
         #: an int8 model's accuracy on this CPU class (`service.engine.cpu.int8_check`); None for a float model
         self.int8 = int8
-        # Shrink the CPU arena back at the end of every run: without it the arena keeps the peak of the
-        # largest image ever served (1.5 GB after warm-up at 384x1280); with it the extra regions are freed.
-        self._run_options = ort.RunOptions()
-        self._run_options.add_run_config_entry("memory.enable_memory_arena_shrinkage", "cpu:0")
+        #: runs on at least this many pixels shrink the CPU arena back at their end, smaller ones keep it (as
+        #: the HTTP route trims the heap after such images). Why not every run: the arena then holds the
+        #: working set of the network size (~1.1 GB for the int8 384x1280 flip graph; the peak is the same
+        #: either way) and the next run allocates nothing, where a shrunk one faults it all in again, 0.28 s of
+        #: a 1.30 s CPU EP inference (docs/reliability.md). Larger images grow it; shrinking after them
+        #: returns that growth.
+        self.release_after_pixels = release_after_pixels
+        self._keep_arena = ort.RunOptions()
+        self._shrink_arena = ort.RunOptions()
+        self._shrink_arena.add_run_config_entry("memory.enable_memory_arena_shrinkage", "cpu:0")
         #: seconds of one warm-up inference at the network size (None before `warm_up`): the first estimate of
         #: a request's run time, before any request has been timed
         self.warmup_run_s: float | None = None
@@ -172,7 +181,9 @@ class DepthSession:
         if images_rgb.dtype != np.uint8 or images_rgb.ndim != 4 or images_rgb.shape[3] != 3:
             raise ValueError(f"expected uint8 (N, H, W, 3), got {images_rgb.dtype} {images_rgb.shape}")
         feeds = {INPUT_NAME: np.ascontiguousarray(images_rgb)}
-        outputs = self._session.run(list(names), feeds, self._run_options)
+        batch, height, width = images_rgb.shape[:3]
+        large = batch * height * width >= self.release_after_pixels
+        outputs = self._session.run(list(names), feeds, self._shrink_arena if large else self._keep_arena)
         for name, output in zip(names, outputs, strict=True):
             if output.shape != images_rgb.shape[:3]:
                 raise RuntimeError(f"model returned {name} of shape {output.shape} for {images_rgb.shape}")
@@ -272,7 +283,9 @@ def _open(
     session = _create(path, provider, threads, precision, config)
     info = check_model(session)
     int8 = _checked_int8(info)
-    depth_session = DepthSession(session, info, path, threads, precision, int8)
+    depth_session = DepthSession(
+        session, info, path, threads, precision, int8, release_after_pixels=config.release_after_pixels
+    )
     warm_s = depth_session.warm_up(warmup_runs)
     log.info(
         "loaded %s (%s) on %s (%s), %d threads, in %.2f s (warm-up: %d runs, %.2f s)",
@@ -304,7 +317,14 @@ def open_exact(path: Path, provider: str, config: SessionConfig | None = None) -
     threads = config.threads or available_cores()
     precision = resolve_precision(config.precision)
     session = _create(path, provider, threads, precision, config)
-    return DepthSession(session, check_model(session), path, threads, precision)
+    return DepthSession(
+        session,
+        check_model(session),
+        path,
+        threads,
+        precision,
+        release_after_pixels=config.release_after_pixels,
+    )
 
 
 def inspect_model(path: Path) -> ModelInfo:

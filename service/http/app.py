@@ -50,6 +50,7 @@ def load_configured_session(settings: Settings) -> DepthSession:
         openvino_options=settings.openvino_options,
         session_config=settings.session_config,
         cache_dir=settings.cache_dir,
+        release_after_pixels=settings.release_after_pixels,
     )
     return load_session(settings.model_path, config, warmup_runs=settings.warmup_runs)
 

@@ -26,9 +26,6 @@ from service.maps.pointcloud import DEFAULT_MAX_DEPTH_M, PLY_MEDIA_TYPE
 from service.maps.quantity import Quantity
 from service.params import FOCAL_PX, MAX_DEPTH_M, PRINCIPAL_POINT_PX, Range
 
-#: After an image of at least this many pixels, freed memory is handed back to the system (`service.engine.memory`).
-RELEASE_AFTER_PIXELS = 4_000_000
-
 router = APIRouter(tags=["depth"])
 
 _BINARY = {"schema": {"type": "string", "format": "binary"}}
@@ -132,7 +129,7 @@ def _process(data: bytes, job: _Job, session: DepthSession) -> _Answer:
     height, width = prediction.disparity_px.shape
     rendered = render(prediction, job.request)
     del prediction
-    if height * width >= RELEASE_AFTER_PIXELS:
+    if height * width >= session.release_after_pixels:  # as the session shrinks its arena
         release_freed_memory()
     return _Answer(rendered, height, width)
 
