@@ -307,17 +307,10 @@ def quantize_int8(
     `export.quantize_qdq.quantize_qdq`, each with `overflow_fix` resolved its own way; the same checks,
     ExportError (one line, nothing written) on failure."""
     if resolve_backend(backend) == "nncf":
-        return quantize_model(
-            fp32_model,
-            output,
-            calibration_images,
-            evaluation_images,
-            max_rel_error=max_rel_error,
-            overflow_fix=overflow_fix,
-        )
-    from export.quantize_qdq import quantize_qdq
-
-    return quantize_qdq(
+        quantize = quantize_model
+    else:
+        from export.quantize_qdq import quantize_qdq as quantize
+    return quantize(
         fp32_model,
         output,
         calibration_images,

@@ -11,8 +11,9 @@ reads OpenVINO IR, so the int8 model NNCF writes (an IR wrapped in an EPContext 
 through onnxruntime; and it is mainline `onnxruntime`, the package users expect.
 
 The plugin claims Intel hardware only (its factory skips a device whose vendor is not Intel's), so on an AMD
-CPU it loads but offers no device: the service then runs fp32 on onnxruntime's CPU EP, and an int8 model, which
-needs OpenVINO, cannot run (`unavailable_reason` says why, in the log and in every error that follows from it).
+CPU it loads but offers no device: the service then runs on onnxruntime's CPU EP (the fp32 graph, or the
+onnxruntime QDQ int8 model), and an NNCF int8 model, an OpenVINO IR, cannot run (`unavailable_reason` says why, in
+the log and in every error that follows from it).
 
 Batch fixed to 1 (`reshape_input`; H and W stay dynamic): with a dynamic batch OpenVINO picks shape-agnostic
 kernels, markedly slower. The service infers one image per call anyway.
