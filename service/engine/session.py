@@ -225,11 +225,14 @@ def _candidates(provider: Provider) -> list[str]:
 
 
 def session_options(threads: int, config: SessionConfig) -> ort.SessionOptions:
-    """The served session's onnxruntime options: `threads` intra-op threads, sequential, every graph
-    optimisation, no memory pattern, `config.session_config`'s entries. Why public: the profiler
-    (`benchmarks.profile`) adds onnxruntime's profiling to exactly these."""
+    """The served session's onnxruntime options: `threads` intra-op threads shared out among `config.streams`
+    concurrent runs (at least 1 each), sequential, every graph optimisation, no memory pattern,
+    `config.session_config`'s entries. Why share them: concurrent runs of one onnxruntime session share its
+    intra-op pool, and each run's calling thread works too, so N runs on `threads` pool threads oversubscribe the
+    cores (docs/benchmarks.md). Why public: the profiler (`benchmarks.profile`) adds onnxruntime's profiling to
+    exactly these."""
     options = ort.SessionOptions()
-    options.intra_op_num_threads = threads
+    options.intra_op_num_threads = max(1, threads // max(1, config.streams))
     options.inter_op_num_threads = 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL

@@ -19,6 +19,7 @@ from service.engine.session import (
     cpu_flags,
     load_session,
     resolve_precision,
+    session_options,
 )
 from service.errors import ModelLoadError
 from tests.openvino_ep import OPENVINO_EXPECTED
@@ -100,6 +101,17 @@ def test_session_config_entries_reach_onnxruntime(model_path: Path) -> None:
     options = load_session(model_path, config).ort_session.get_session_options()
     assert options.get_session_config_entry("session.intra_op.allow_spinning") == "0"
     assert options.intra_op_num_threads == available_cores()
+
+
+def test_concurrent_streams_share_out_the_intra_op_threads(model_path: Path) -> None:
+    assert [session_options(4, SessionConfig(streams=n)).intra_op_num_threads for n in (1, 2, 3, 8)] == [
+        4,
+        2,
+        1,
+        1,
+    ]
+    session = load_session(model_path, SessionConfig(provider="cpu", threads=2, streams=2))
+    assert session.threads == 2 and session.ort_session.get_session_options().intra_op_num_threads == 1
 
 
 def test_cpu_provider_with_threads_defaulting_to_the_cores(
