@@ -17,6 +17,7 @@ import pytest
 from benchmarks import latency as bench
 from service.engine.cpu import cpu_flags
 from service.engine.openvino import unavailable_reason
+from service.engine.session import available_cores
 from tests.conftest import KITTI_LEFT
 from tests.openvino_ep import OPENVINO_EXPECTED
 from tests.tiny_onnx import write_int8_wrapper, write_tiny_model
@@ -111,7 +112,11 @@ def test_derived_figures_come_from_the_measured_numbers(report: dict) -> None:
             passes * floor["gflop_per_pass"] * 1e9 / (rate * 1e12), rel=1e-12
         )
         assert row["ratio_to_floor"] == pytest.approx(row["median_s"] / row["floor_s"], rel=1e-12)
-        assert 0.0 <= row["timing"]["cpu_share"] <= 1.5
+        # share = CPU time / (wall x threads): the CPU time is at most every core busy for the wall time, give or
+        # take the kernel's accounting of other threads' time (ticks of a few ms; these runs take a few ms)
+        wall_s = sum(samples)
+        cpu_s = row["timing"]["cpu_share"] * row["threads"] * wall_s
+        assert 0.0 <= cpu_s <= available_cores() * wall_s + 0.02
 
 
 def test_error_is_against_cpu_fp32_of_the_same_variant(report: dict) -> None:
