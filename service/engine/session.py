@@ -134,11 +134,10 @@ class DepthSession:
         #: an int8 model's accuracy on this CPU class (`service.engine.cpu.int8_check`); None for a float model
         self.int8 = int8
         #: runs on at least this many pixels shrink the CPU arena back at their end, smaller ones keep it (as
-        #: the HTTP route trims the heap after such images). Why not every run: the arena then holds the
-        #: working set of the network size (~1.1 GB for the int8 384x1280 flip graph; the peak is the same
-        #: either way) and the next run allocates nothing, where a shrunk one faults it all in again, 0.28 s of
-        #: a 1.30 s CPU EP inference (docs/reliability.md). Larger images grow it; shrinking after them
-        #: returns that growth.
+        #: the HTTP route trims the heap after such images). Why not every run: a kept arena holds the working
+        #: set of the network size (the peak is the same either way) and the next run allocates nothing, where
+        #: a shrunk one faults it all in again (the cost is in docs/reliability.md). Larger images grow it;
+        #: shrinking after them returns that growth.
         self.release_after_pixels = release_after_pixels
         self._keep_arena = ort.RunOptions()
         self._shrink_arena = ort.RunOptions()

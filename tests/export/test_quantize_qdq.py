@@ -142,8 +142,7 @@ def test_overflow_fix_sets_the_weights_width(tmp_path: Path, fix: str, levels: i
     # the random network's ~0.01 px disparities miss the 1 % bar: this test is about the weights
     assert main([*_random_int8(output), "--int8-overflow-fix", fix, "--max-int8-error", "1"]) == 0
     model = onnx.load(str(output))
-    assert (
-        _weight_levels(model) == levels
-    )  # symmetric MinMax: each channel's largest weight on the last level
+    # symmetric MinMax: each channel's largest weight on the last level
+    assert _weight_levels(model) == levels
     meta = {p.key: p.value for p in model.metadata_props}
     assert meta["mrm.int8_overflow_fix"] == fix and f"{bits}-bit weights" in meta["mrm.quantization"]

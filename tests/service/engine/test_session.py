@@ -104,12 +104,8 @@ def test_session_config_entries_reach_onnxruntime(model_path: Path) -> None:
 
 
 def test_concurrent_streams_share_out_the_intra_op_threads(model_path: Path) -> None:
-    assert [session_options(4, SessionConfig(streams=n)).intra_op_num_threads for n in (1, 2, 3, 8)] == [
-        4,
-        2,
-        1,
-        1,
-    ]
+    shared = [session_options(4, SessionConfig(streams=n)).intra_op_num_threads for n in (1, 2, 3, 8)]
+    assert shared == [4, 2, 1, 1]
     session = load_session(model_path, SessionConfig(provider="cpu", threads=2, streams=2))
     assert session.threads == 2 and session.ort_session.get_session_options().intra_op_num_threads == 1
 
