@@ -2,19 +2,22 @@
 
 For CPUs where the OpenVINO EP does not run (the plugin offers no device on AMD CPUs, `service.engine.openvino`),
 so the NNCF route of `export.quantize` cannot be served. Route: `onnxruntime.quantization.quantize_static` in QDQ
-format on the convolutions only (onnxruntime fuses each into a `QLinearConv`; the warps and correlation stay fp32),
-per-channel symmetric int8 weights, uint8 activations, MinMax calibration on real frames (each at its own size).
-The weights have 7 bits (`reduce_range`, recorded as overflow_fix `enable`) or 8 (`disable`); `auto` takes 8 where
-this CPU has exact int8 dot products (VNNI, AMX) and 7 elsewhere (`resolve_qdq_overflow_fix`). Why: without VNNI
-onnxruntime, like oneDNN, sums the u8 x s8 pairs in a saturating 16-bit intermediate (`service.engine.cpu`, and
-`quantize_static`'s own docstring); 7-bit weights keep every pair in range, as NNCF's `overflow_fix=enable` does,
-so such a model is served on every CPU class, while 8-bit ones, a quarter of the error on a VNNI CPU
-(docs/export.md), are refused by the service on a CPU without VNNI. NNCF's `first_layer` has no counterpart:
-`quantize_static` quantizes every layer alike.
-Why the convolutions only: they are the FLOPs; quantizing the Relus, the Adds or a `ConvTranspose` as well took
-the same time or longer (docs/benchmarks.md). The deconvolutions are quantized when the fp32 export wrote them
-as polyphase convolutions (`export.polyphase`, what `mrm-export --deconv auto` does for this backend); a
-`ConvTranspose` runs in fp32 on the CPU EP.
+format on the convolutions, their sums and their ReLUs (onnxruntime fuses each convolution into a `QLinearConv`,
+each sum into a `QLinearAdd`, and drops each ReLU into the quantization of the tensor before it; the warps and the
+correlation stay fp32), per-channel symmetric int8 weights, uint8 activations, MinMax calibration on real frames
+(each at its own size). The weights have 7 bits (`reduce_range`, recorded as overflow_fix `enable`) or 8
+(`disable`); `auto` takes 8 where this CPU has exact int8 dot products (VNNI, AMX) and 7 elsewhere
+(`resolve_qdq_overflow_fix`). Why: without VNNI onnxruntime, like oneDNN, sums the u8 x s8 pairs in a saturating
+16-bit intermediate (`service.engine.cpu`, and `quantize_static`'s own docstring); 7-bit weights keep every pair
+in range, as NNCF's `overflow_fix=enable` does, so such a model is served on every CPU class, while 8-bit ones, a
+quarter of the error on a VNNI CPU (docs/export.md), are refused by the service on a CPU without VNNI. NNCF's
+`first_layer` has no counterpart: `quantize_static` quantizes every layer alike.
+Why those operators: with the sums and ReLUs quantized, consecutive convolutions pass uint8 tensors to each other
+instead of dequantizing to fp32, adding or rectifying and quantizing again; quantizing the concatenations as well
+took longer (docs/benchmarks.md has the figures). The deconvolutions are quantized when the fp32 export wrote
+them as polyphase convolutions (`export.polyphase`, what `mrm-export --deconv auto` does for this backend); a
+`ConvTranspose` runs in fp32 on the CPU EP. Every `Shape` of a dequantized tensor reads the quantized tensor
+instead (`read_shapes_before_dequantize`): the same shape, without dequantizing a whole tensor to read it.
 
 Checks as `export.quantize`: the file passes the service's contract on the CPU EP, and the int8 disparity on the
 held-out images against the fp32 graph on the CPU EP must have a mean relative error of at most `max_rel_error`,
@@ -53,13 +56,13 @@ QDQ_OVERFLOW_FIXES = (OVERFLOW_FIX_ALL, "disable")
 #: `mrm.int8_preset` of a QDQ model.
 QDQ_PRESET = "onnxruntime-qdq-minmax"
 #: The operators quantized (module docstring).
-QUANTIZED_OPS = ("Conv",)
+QUANTIZED_OPS = ("Conv", "Add", "Relu")
 
 
 def qdq_tag(overflow_fix: str) -> str:
     """`mrm.quantization` of a QDQ model quantized with `overflow_fix` (one of QDQ_OVERFLOW_FIXES)."""
     bits = 7 if overflow_fix == OVERFLOW_FIX_ALL else 8
-    return f"int8 onnxruntime QDQ (convolutions; per-channel {bits}-bit weights, uint8 activations, MinMax)"
+    return f"int8 onnxruntime QDQ (convolutions, sums, ReLUs; per-channel {bits}-bit weights, uint8 activations, MinMax)"
 
 
 def resolve_qdq_overflow_fix(overflow_fix: str, cpu: str) -> str:
@@ -104,21 +107,60 @@ def _write_qdq(fp32_model: Path, target: Path, calibration_images: Sequence[Path
         _quantize_static(fp32_model, target, reader, reduce_range=overflow_fix == OVERFLOW_FIX_ALL)
     finally:
         root.removeFilter(_not_the_preprocessing_hint)
-    graph = onnx.load(str(target), load_external_data=False).graph
-    return sum(1 for node in graph.node if node.op_type == "QuantizeLinear")
+    model = onnx.load(str(target))
+    read_shapes_before_dequantize(model.graph)
+    onnx.save(model, str(target))
+    return sum(1 for node in model.graph.node if node.op_type == "QuantizeLinear")
+
+
+def read_shapes_before_dequantize(graph: Any) -> int:
+    """Point every `Shape` node of `graph` (an `onnx.GraphProto`, changed in place) that reads a
+    `DequantizeLinear` output at that node's quantized input instead; the number rewired. Exact: dequantizing
+    keeps the shape. Why: onnxruntime gives each consumer of a quantized tensor a `DequantizeLinear` of its own,
+    so a `Shape` (the exported network reads sizes at run time) made it dequantize a whole tensor for its shape."""
+    producers = {output: node for node in graph.node for output in node.output}
+    rewired = 0
+    for node in graph.node:
+        source = producers.get(node.input[0]) if node.op_type == "Shape" else None
+        if source is not None and source.op_type == "DequantizeLinear":
+            node.input[0] = source.input[0]
+            rewired += 1
+    return rewired
+
+
+def convolution_layers(graph: Any) -> list[str]:
+    """Names of the nodes of the convolution layers in `graph` (an `onnx.GraphProto`): every `Conv`, every
+    `Add` of two convolutions or of a convolution and such a sum (`model.layers.ConvReLU` on the parts of a
+    concatenation), and every `Relu` of either. Why not every `Add` and `Relu`: the warps' interpolation and
+    the output resize add too, and quantizing those puts the disparity itself through 8 bits."""
+    producers = {output: node for node in graph.node for output in node.output}
+    layers: set[str] = set()
+    for node in graph.node:  # topological order: a sum's inputs are classified before it
+        inputs = [producers.get(name) for name in node.input]
+        from_layers = [source is not None and source.name in layers for source in inputs]
+        if (
+            node.op_type == "Conv"
+            or (node.op_type == "Add" and all(from_layers))
+            or (node.op_type == "Relu" and from_layers[0])
+        ):
+            layers.add(node.name)
+    return [node.name for node in graph.node if node.name in layers]
 
 
 def _quantize_static(fp32_model: Path, target: Path, reader: Any, *, reduce_range: bool) -> None:
     """onnxruntime's static quantization with the settings of the module docstring (7-bit weights where
-    `reduce_range`)."""
+    `reduce_range`), on `convolution_layers` only."""
+    import onnx
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
+    layers = convolution_layers(onnx.load(str(fp32_model), load_external_data=False).graph)
     quantize_static(
         str(fp32_model),
         str(target),
         reader,
         quant_format=QuantFormat.QDQ,
         op_types_to_quantize=list(QUANTIZED_OPS),
+        nodes_to_quantize=layers,
         per_channel=True,
         reduce_range=reduce_range,
         activation_type=QuantType.QUInt8,

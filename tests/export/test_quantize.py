@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import re
 import shutil
 from pathlib import Path
 
@@ -112,6 +113,14 @@ def test_int8_export_is_an_epcontext_wrapper_of_an_nncf_ir(quantized) -> None:
     assert "mean rel error" in printed and f"{len(fake_quantize)} FakeQuantize" in printed
 
 
+def printed_errors(printed: str) -> tuple[float, float]:
+    """(mean, worst image) relative error as `mrm-export` printed them (4 digits; the metadata holds 5, so the
+    two agree to rounding, not digit for digit)."""
+    found = re.search(r"mean rel error (\S+) \(worst image (\S+)\)", printed)
+    assert found is not None, printed
+    return float(found.group(1)), float(found.group(2))
+
+
 @requires_openvino
 def test_int8_metadata_records_the_cpu_class_the_errors_and_the_quantization(quantized) -> None:
     output, _, printed = quantized
@@ -124,7 +133,7 @@ def test_int8_metadata_records_the_cpu_class_the_errors_and_the_quantization(qua
         mean,
         worst,
     )  # the worst image's mean is at least the mean over all images
-    assert f"mean rel error {mean:.3e} (worst image {worst:.3e})" in printed
+    assert printed_errors(printed) == pytest.approx((mean, worst), rel=1e-3)
 
 
 def test_auto_overflow_fix_is_first_layer_only_with_exact_int8_dot_products() -> None:

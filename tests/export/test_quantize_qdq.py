@@ -1,6 +1,6 @@
 """`mrm-export --quantize int8 --int8-backend onnxruntime` (export/quantize_qdq.py): one QDQ file that the
-service serves on the CPU EP, within the 1 % bar on held-out frames; where `auto` picks it; its 7- or 8-bit
-weights; what it refuses."""
+service serves on the CPU EP, within the 1 % bar on held-out frames; its quantized sums and ReLUs and its shapes
+read before dequantizing; where `auto` picks it; its 7- or 8-bit weights; what it refuses."""
 
 from __future__ import annotations
 
@@ -9,20 +9,27 @@ from pathlib import Path
 
 import numpy as np
 import onnx
+import onnxruntime as ort
 import pytest
 import torch
 
 from export.cli import main
 from export.onnx_export import read_rgb
 from export.quantize import ExportError, relative_errors, resolve_backend
-from export.quantize_qdq import QDQ_PRESET, qdq_tag, resolve_qdq_overflow_fix
+from export.quantize_qdq import (
+    QDQ_PRESET,
+    convolution_layers,
+    qdq_tag,
+    read_shapes_before_dequantize,
+    resolve_qdq_overflow_fix,
+)
 from export.wrapper import DisparityGraph
 from model.checkpoint import load_checkpoint
 from service.contract import CPU_EP
 from service.engine.cpu import cpu_class, cpu_flags
 from service.engine.session import SessionConfig, load_session
 from tests.export.test_onnx_export import write_he_checkpoint
-from tests.export.test_quantize import ARGS, HELD_OUT, _export
+from tests.export.test_quantize import ARGS, HELD_OUT, _export, printed_errors
 from tests.openvino_ep import OPENVINO_EXPECTED
 
 NET_SIZE = (64, 128)
@@ -70,7 +77,86 @@ def test_the_qdq_export_is_one_file_with_its_measurements(qdq) -> None:
     assert meta["mrm.int8_cpu_class"] == cpu_class(cpu_flags()) and meta["mrm.int8_overflow_fix"] == fix
     mean, worst = float(meta["mrm.int8_mean_rel_error"]), float(meta["mrm.int8_worst_frame_rel_error"])
     assert 0 < mean <= worst and mean <= 0.01
-    assert "int8: onnxruntime QDQ" in printed and f"mean rel error {mean:.3e}" in printed
+    assert "int8: onnxruntime QDQ" in printed
+    assert printed_errors(printed) == pytest.approx((mean, worst), rel=1e-3)
+
+
+def test_the_qdq_graph_quantizes_the_layers_sums_and_relus_only(qdq) -> None:
+    graph = onnx.load(str(qdq[0])).graph
+    producers = {output: node for node in graph.node for output in node.output}
+
+    def reads_dequantized(node: onnx.NodeProto) -> list[bool]:
+        return [getattr(producers.get(name), "op_type", "") == "DequantizeLinear" for name in node.input]
+
+    adds = [reads_dequantized(node) for node in graph.node if node.op_type == "Add"]
+    # the layers' sums read two dequantized parts; the warps' and the output resize's sums stay fp32
+    assert [True, True] in adds and [False, False] in adds and all(all(a) or not any(a) for a in adds)
+    # every ReLU is folded into the quantization of the tensor before it: none is left
+    assert not [node for node in graph.node if node.op_type == "Relu"]
+    shapes = [producers.get(node.input[0]) for node in graph.node if node.op_type == "Shape"]
+    assert shapes and not [node for node in shapes if node is not None and node.op_type == "DequantizeLinear"]
+
+
+def _node(op: str, inputs: list[str], name: str) -> onnx.NodeProto:
+    return onnx.helper.make_node(op, inputs, [name], name=name)
+
+
+def test_the_convolution_layers_are_convs_their_sums_and_relus() -> None:
+    nodes = [
+        _node("Conv", ["x", "w"], "a"),
+        _node("Conv", ["x", "w"], "b"),
+        _node("Add", ["a", "b"], "ab"),
+        _node("Conv", ["x", "w"], "c"),
+        _node("Add", ["ab", "c"], "abc"),
+        _node("Relu", ["abc"], "layer"),
+        _node("Mul", ["layer", "x"], "m"),
+        _node("Add", ["m", "layer"], "warp_sum"),  # one input not from a layer
+        _node("Relu", ["m"], "warp_relu"),
+        _node("Relu", ["a"], "conv_relu"),
+    ]
+    graph = onnx.helper.make_graph(nodes, "layers", [], [])
+    assert convolution_layers(graph) == ["a", "b", "ab", "c", "abc", "layer", "conv_relu"]
+
+
+def _quantize_dequantize_shape() -> onnx.ModelProto:
+    """x (1, 2, 3) float -> QuantizeLinear -> DequantizeLinear -> (Relu -> y, Shape -> shape)."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    scale = numpy_helper.from_array(np.array(0.1, np.float32), "scale")
+    zero = numpy_helper.from_array(np.array(0, np.uint8), "zero")
+    nodes = [
+        helper.make_node("QuantizeLinear", ["x", "scale", "zero"], ["q"]),
+        helper.make_node("DequantizeLinear", ["q", "scale", "zero"], ["dq"]),
+        helper.make_node("Relu", ["dq"], ["y"]),
+        helper.make_node("Shape", ["dq"], ["shape"]),
+    ]
+    graph = helper.make_graph(
+        nodes,
+        "qdq_shape",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 2, 3])],
+        [
+            helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 2, 3]),
+            helper.make_tensor_value_info("shape", TensorProto.INT64, [3]),
+        ],
+        [scale, zero],
+    )
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+
+
+def test_a_shape_reads_the_quantized_tensor_with_the_same_answers() -> None:
+    model = _quantize_dequantize_shape()
+    x = np.linspace(-1, 2, 6, dtype=np.float32).reshape(1, 2, 3)
+
+    def run(m: onnx.ModelProto) -> list[np.ndarray]:
+        session = ort.InferenceSession(m.SerializeToString(), providers=[CPU_EP])
+        return session.run(None, {"x": x})
+
+    before = run(model)
+    assert read_shapes_before_dequantize(model.graph) == 1
+    assert [node.input[0] for node in model.graph.node if node.op_type == "Shape"] == ["q"]
+    after = run(model)
+    assert after[1].tolist() == [1, 2, 3] and np.array_equal(before[0], after[0])
+    assert read_shapes_before_dequantize(model.graph) == 0  # nothing left to rewire
 
 
 def test_the_service_serves_it_on_the_cpu_provider_close_to_fp32_pytorch(qdq) -> None:
