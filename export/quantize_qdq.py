@@ -13,8 +13,10 @@ in range, as NNCF's `overflow_fix=enable` does, so such a model is served on eve
 quarter of the error on a VNNI CPU (docs/export.md), are refused by the service on a CPU without VNNI. NNCF's
 `first_layer` has no counterpart: `quantize_static` quantizes every layer alike.
 Why those operators: with the sums and ReLUs quantized, consecutive convolutions pass uint8 tensors to each other
-instead of dequantizing to fp32, adding or rectifying and quantizing again; quantizing the concatenations as well
-took longer (docs/benchmarks.md has the figures). The deconvolutions are quantized when the fp32 export wrote
+instead of dequantizing to fp32, adding or rectifying and quantizing again; and a `Transpose`, `Reshape` or
+`Gather` of a quantized tensor (the warps' pixel gathers, the reorders) moves it as uint8, with its scale, so
+exactly (`quantize_static` leaves those of fp32 tensors alone). Quantizing the concatenations as well took
+longer (docs/benchmarks.md has the figures). The deconvolutions are quantized when the fp32 export wrote
 them as polyphase convolutions (`export.polyphase`, what `mrm-export --deconv auto` does for this backend); a
 `ConvTranspose` runs in fp32 on the CPU EP. Every `Shape` of a dequantized tensor reads the quantized tensor
 instead (`read_shapes_before_dequantize`): the same shape, without dequantizing a whole tensor to read it.
@@ -55,8 +57,10 @@ log = logging.getLogger(__name__)
 QDQ_OVERFLOW_FIXES = (OVERFLOW_FIX_ALL, "disable")
 #: `mrm.int8_preset` of a QDQ model.
 QDQ_PRESET = "onnxruntime-qdq-minmax"
-#: The operators quantized (module docstring).
+#: The operators of the convolution layers quantized (module docstring, `convolution_layers`).
 QUANTIZED_OPS = ("Conv", "Add", "Relu")
+#: The data movements that move a quantized tensor as uint8 (module docstring).
+MOVED_OPS = ("Transpose", "Reshape", "Gather")
 
 
 def qdq_tag(overflow_fix: str) -> str:
@@ -153,14 +157,15 @@ def _quantize_static(fp32_model: Path, target: Path, reader: Any, *, reduce_rang
     import onnx
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
-    layers = convolution_layers(onnx.load(str(fp32_model), load_external_data=False).graph)
+    graph = onnx.load(str(fp32_model), load_external_data=False).graph
+    moves = [node.name for node in graph.node if node.op_type in MOVED_OPS]
     quantize_static(
         str(fp32_model),
         str(target),
         reader,
         quant_format=QuantFormat.QDQ,
-        op_types_to_quantize=list(QUANTIZED_OPS),
-        nodes_to_quantize=layers,
+        op_types_to_quantize=[*QUANTIZED_OPS, *MOVED_OPS],
+        nodes_to_quantize=convolution_layers(graph) + moves,
         per_channel=True,
         reduce_range=reduce_range,
         activation_type=QuantType.QUInt8,

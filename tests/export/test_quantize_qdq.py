@@ -17,6 +17,7 @@ from export.cli import main
 from export.onnx_export import read_rgb
 from export.quantize import ExportError, relative_errors, resolve_backend
 from export.quantize_qdq import (
+    MOVED_OPS,
     QDQ_PRESET,
     convolution_layers,
     qdq_tag,
@@ -81,18 +82,34 @@ def test_the_qdq_export_is_one_file_with_its_measurements(qdq) -> None:
     assert printed_errors(printed) == pytest.approx((mean, worst), rel=1e-3)
 
 
-def test_the_qdq_graph_quantizes_the_layers_sums_and_relus_only(qdq) -> None:
+def test_the_qdq_graph_quantizes_the_layers_and_moves_their_tensors_as_uint8(qdq) -> None:
     graph = onnx.load(str(qdq[0])).graph
     producers = {output: node for node in graph.node for output in node.output}
 
     def reads_dequantized(node: onnx.NodeProto) -> list[bool]:
         return [getattr(producers.get(name), "op_type", "") == "DequantizeLinear" for name in node.input]
 
-    adds = [reads_dequantized(node) for node in graph.node if node.op_type == "Add"]
-    # the layers' sums read two dequantized parts; the warps' and the output resize's sums stay fp32
-    assert [True, True] in adds and [False, False] in adds and all(all(a) or not any(a) for a in adds)
+    consumers = {name: node.op_type for node in graph.node for name in node.input}
+    adds = {
+        node.name: consumers.get(node.output[0]) == "QuantizeLinear"
+        for node in graph.node
+        if node.op_type == "Add"
+    }
+    # the layers' sums are quantized; the output resize's and the flip blend's sums (outside the network) stay fp32
+    assert any(adds.values()) and all(
+        name.startswith("/network/") for name, quantized in adds.items() if quantized
+    )
+    assert [name for name, quantized in adds.items() if not quantized and not name.startswith("/network/")]
     # every ReLU is folded into the quantization of the tensor before it: none is left
     assert not [node for node in graph.node if node.op_type == "Relu"]
+    moved = [
+        node.op_type
+        for node in graph.node
+        if node.op_type in MOVED_OPS
+        and reads_dequantized(node)[0]
+        and consumers.get(node.output[0]) == "QuantizeLinear"
+    ]
+    assert {"Gather", "Transpose"} <= set(moved)  # the warps' gathers and reorders move uint8 tensors
     shapes = [producers.get(node.input[0]) for node in graph.node if node.op_type == "Shape"]
     assert shapes and not [node for node in shapes if node is not None and node.op_type == "DequantizeLinear"]
 
