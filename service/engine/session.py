@@ -40,6 +40,7 @@ from service.contract import (
     tensor_specs,
 )
 from service.engine.cpu import Int8Check, cpu_flags, model_int8_check
+from service.engine.memory import release_freed_memory
 from service.engine.openvino import add_openvino, available_providers, provider_options, unavailable_reason
 from service.errors import ModelLoadError
 from service.settings import RELEASE_AFTER_PIXELS, Precision, Provider
@@ -133,11 +134,12 @@ class DepthSession:
         self.precision = f"int8+{hint}" if META_QUANTIZATION in info.metadata else hint
         #: an int8 model's accuracy on this CPU class (`service.engine.cpu.int8_check`); None for a float model
         self.int8 = int8
-        #: runs on at least this many pixels shrink the CPU arena back at their end, smaller ones keep it (as
-        #: the HTTP route trims the heap after such images). Why not every run: a kept arena holds the working
-        #: set of the network size (the peak is the same either way) and the next run allocates nothing, where
-        #: a shrunk one faults it all in again (the cost is in docs/reliability.md). Larger images grow it;
-        #: shrinking after them returns that growth.
+        #: runs on at least this many pixels shrink the CPU arena back at their end and return the freed heap
+        #: pages to the system (`release_freed_memory`, under every entry point; the HTTP route trims once more
+        #: after encoding), smaller ones keep it. Why not every run: a kept arena holds the working set of the
+        #: network size (the peak is the same either way) and the next run allocates nothing, where a shrunk
+        #: one faults it all in again (the cost is in docs/reliability.md). Larger images grow it; shrinking
+        #: after them returns that growth.
         self.release_after_pixels = release_after_pixels
         self._keep_arena = ort.RunOptions()
         self._shrink_arena = ort.RunOptions()
@@ -183,6 +185,8 @@ class DepthSession:
         batch, height, width = images_rgb.shape[:3]
         large = batch * height * width >= self.release_after_pixels
         outputs = self._session.run(list(names), feeds, self._shrink_arena if large else self._keep_arena)
+        if large:
+            release_freed_memory()
         for name, output in zip(names, outputs, strict=True):
             if output.shape != images_rgb.shape[:3]:
                 raise RuntimeError(f"model returned {name} of shape {output.shape} for {images_rgb.shape}")

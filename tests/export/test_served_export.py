@@ -11,7 +11,7 @@ import io
 import shutil
 import subprocess
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import httpx
@@ -129,16 +129,36 @@ def test_depth_route_serves_the_uncertainty_and_points_of_the_export(client: Tes
     assert int(ply.headers["x-mrm-points"]) > 0
 
 
-def test_memory_is_handed_back_after_a_large_image(tmp_path: Path, exported: Path) -> None:
+def _post_v1(base_url: str, data: bytes) -> None:
+    response = httpx.post(f"{base_url}/v1/depth", content=data, timeout=120)
+    assert response.status_code == 200, response.text
+
+
+def _infer_v2(base_url: str, data: bytes) -> None:
+    """The Open Inference Protocol through `tritonclient`: the PNG as `image_bytes`, the disparity as binary."""
+    import tritonclient.http as triton
+
+    with triton.InferenceServerClient(base_url.removeprefix("http://"), network_timeout=120) as client:
+        tensor = triton.InferInput("image_bytes", [1], "BYTES")
+        tensor.set_data_from_numpy(np.array([data], dtype=object), binary_data=True)
+        output = triton.InferRequestedOutput("disparity", binary_data=True)
+        result = client.infer("monoresmatch", [tensor], outputs=[output])
+        assert result.as_numpy("disparity") is not None
+
+
+@pytest.mark.parametrize("send", [_post_v1, _infer_v2], ids=["v1", "v2"])
+def test_memory_is_handed_back_after_a_large_image(
+    tmp_path: Path, exported: Path, send: Callable[[str, bytes], None]
+) -> None:
     """A real network (the tiny stand-in graph of tests/service allocates differently): after a 12 Mpx image the
-    server's RSS falls back near where it was (arena shrinkage + malloc_trim on the CPU provider)."""
+    server's RSS falls back near where it was (arena shrinkage + malloc_trim on the CPU provider), whichever
+    protocol brought it."""
     proc = start_server(tmp_path, "--model", str(exported), "--provider", "cpu", "--threads", "1")
     try:
         proc.wait_until("/readyz", 200)
-        httpx.post(f"{proc.base_url}/v1/depth", content=png_bytes(640, 480), timeout=60)
+        send(proc.base_url, png_bytes(640, 480))
         before = _rss_mib(proc.process.pid)
-        response = httpx.post(f"{proc.base_url}/v1/depth", content=png_bytes(4000, 3000), timeout=120)
-        assert response.status_code == 200
+        send(proc.base_url, png_bytes(4000, 3000))
         peak, after = _hwm_mib(proc.process.pid), _rss_mib(proc.process.pid)
     finally:
         proc.stop()
