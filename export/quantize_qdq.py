@@ -13,9 +13,10 @@ in range, as NNCF's `overflow_fix=enable` does, so such a model is served on eve
 quarter of the error on a VNNI CPU (docs/export.md), are refused by the service on a CPU without VNNI. NNCF's
 `first_layer` has no counterpart: `quantize_static` quantizes every layer alike.
 Why those operators: with the sums and ReLUs quantized, consecutive convolutions pass uint8 tensors to each other
-instead of dequantizing to fp32, adding or rectifying and quantizing again; and a `Transpose`, `Reshape` or
-`Gather` of a quantized tensor (the warps' pixel gathers, the reorders) moves it as uint8, with its scale, so
-exactly (`quantize_static` leaves those of fp32 tensors alone). Quantizing the concatenations as well took
+instead of dequantizing to fp32, adding or rectifying and quantizing again; and a `Transpose`, `Reshape`,
+`Gather` or `Slice` of a quantized tensor (the warps' pixel gathers, the reorders) moves it as uint8, with its
+scale, so exactly (`quantize_static` leaves those of fp32 tensors alone). The layers with 1 or 2 output channels
+are quantized widened to 16 (`export.widen_layers`: the same numbers, faster int8 kernels). Quantizing the concatenations as well took
 longer (docs/benchmarks.md has the figures). The deconvolutions are quantized when the fp32 export wrote
 them as polyphase convolutions (`export.polyphase`, what `mrm-export --deconv auto` does for this backend); a
 `ConvTranspose` runs in fp32 on the CPU EP. Every `Shape` of a dequantized tensor reads the quantized tensor
@@ -48,6 +49,7 @@ from export.quantize import (
     int8_metadata,
     measure,
 )
+from export.widen_layers import widen_narrow_layers
 from service.contract import CPU_EP, INPUT_NAME, META_INT8_PRESET, META_QUANTIZATION
 from service.engine.cpu import EXACT_INT8_CLASSES, OVERFLOW_FIX_ALL, cpu_class, cpu_flags
 
@@ -60,7 +62,7 @@ QDQ_PRESET = "onnxruntime-qdq-minmax"
 #: The operators of the convolution layers quantized (module docstring, `convolution_layers`).
 QUANTIZED_OPS = ("Conv", "Add", "Relu")
 #: The data movements that move a quantized tensor as uint8 (module docstring).
-MOVED_OPS = ("Transpose", "Reshape", "Gather")
+MOVED_OPS = ("Transpose", "Reshape", "Gather", "Slice")
 
 
 def qdq_tag(overflow_fix: str) -> str:
@@ -103,14 +105,19 @@ def _write_qdq(fp32_model: Path, target: Path, calibration_images: Sequence[Path
     its QuantizeLinear nodes."""
     import onnx
 
+    widened = target.with_name(f"widened-{target.name}")  # beside target: in the export's temporary folder
+    model = onnx.load(str(fp32_model))
+    widen_narrow_layers(model.graph)
+    onnx.save(model, str(widened))
     log.info("quantize: onnxruntime QDQ calibration on %d images", len(calibration_images))
     reader: Any = _Frames(calibration_images)
     root = logging.getLogger()
     root.addFilter(_not_the_preprocessing_hint)
     try:
-        _quantize_static(fp32_model, target, reader, reduce_range=overflow_fix == OVERFLOW_FIX_ALL)
+        _quantize_static(widened, target, reader, reduce_range=overflow_fix == OVERFLOW_FIX_ALL)
     finally:
         root.removeFilter(_not_the_preprocessing_hint)
+        widened.unlink()
     model = onnx.load(str(target))
     read_shapes_before_dequantize(model.graph)
     onnx.save(model, str(target))

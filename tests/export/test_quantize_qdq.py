@@ -24,6 +24,7 @@ from export.quantize_qdq import (
     read_shapes_before_dequantize,
     resolve_qdq_overflow_fix,
 )
+from export.widen_layers import MIN_CHANNELS
 from export.wrapper import DisparityGraph
 from model.checkpoint import load_checkpoint
 from service.contract import CPU_EP
@@ -110,6 +111,10 @@ def test_the_qdq_graph_quantizes_the_layers_and_moves_their_tensors_as_uint8(qdq
         and consumers.get(node.output[0]) == "QuantizeLinear"
     ]
     assert {"Gather", "Transpose"} <= set(moved)  # the warps' gathers and reorders move uint8 tensors
+    # the disparity heads' 1 and 2 output channels are computed 16 wide (export.widen_layers)
+    initializers = {tensor.name: tensor for tensor in graph.initializer}
+    conv_weights = [producers[node.input[1]].input[0] for node in graph.node if node.op_type == "Conv"]
+    assert min(int(initializers[name].dims[0]) for name in conv_weights) == MIN_CHANNELS
     shapes = [producers.get(node.input[0]) for node in graph.node if node.op_type == "Shape"]
     assert shapes and not [node for node in shapes if node is not None and node.op_type == "DequantizeLinear"]
 
