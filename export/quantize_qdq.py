@@ -158,27 +158,62 @@ def convolution_layers(graph: Any) -> list[str]:
     return [node.name for node in graph.node if node.name in layers]
 
 
+def _calibrate(fp32_model: Path, reader: Any, cache: Path) -> None:
+    """MinMax ranges of the tensors of `fp32_model`'s QUANTIZED_OPS over `reader`'s frames, written to `cache`
+    (onnxruntime's calibration cache, which `quantize_static` reads instead of calibrating itself).
+
+    Why not `quantize_static`'s own calibration: its session runs the graph with a ReduceMin and a ReduceMax on
+    every calibrated tensor in onnxruntime's default node order, which kept those tensors alive (peak RSS 18 to
+    24 GB for the 384x1280 flip graph: killed on a 24 GiB machine); the priority-based order frees each after
+    its reductions (docs/export.md has the figures). And the moved tensors (MOVED_OPS) need no range of their own.
+    """
+    import onnxruntime as ort
+    from onnxruntime.quantization import CalibrationMethod, create_calibrator, save_tensors_data
+
+    with tempfile.TemporaryDirectory(prefix=".mrm-calibration-", dir=cache.parent) as folder:
+        calibrator = create_calibrator(
+            fp32_model,
+            list(QUANTIZED_OPS),
+            augmented_model_path=str(Path(folder) / "augmented.onnx"),
+            calibrate_method=CalibrationMethod.MinMax,
+        )
+        options = ort.SessionOptions()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL  # as the calibrator's
+        options.execution_order = ort.ExecutionOrder.PRIORITY_BASED
+        calibrator.infer_session = ort.InferenceSession(
+            calibrator.augmented_model_path, options, providers=[CPU_EP]
+        )
+        calibrator.collect_data(reader)
+        save_tensors_data(calibrator.compute_data(), cache)
+
+
 def _quantize_static(fp32_model: Path, target: Path, reader: Any, *, reduce_range: bool) -> None:
     """onnxruntime's static quantization with the settings of the module docstring (7-bit weights where
-    `reduce_range`), on `convolution_layers` only."""
+    `reduce_range`), on `convolution_layers` and the MOVED_OPS only, calibrated by `_calibrate`."""
     import onnx
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
+    cache = target.with_name(f"ranges-{target.stem}.json")  # beside target: in the export's temporary folder
+    _calibrate(fp32_model, reader, cache)
     graph = onnx.load(str(fp32_model), load_external_data=False).graph
     moves = [node.name for node in graph.node if node.op_type in MOVED_OPS]
-    quantize_static(
-        str(fp32_model),
-        str(target),
-        reader,
-        quant_format=QuantFormat.QDQ,
-        op_types_to_quantize=[*QUANTIZED_OPS, *MOVED_OPS],
-        nodes_to_quantize=convolution_layers(graph) + moves,
-        per_channel=True,
-        reduce_range=reduce_range,
-        activation_type=QuantType.QUInt8,
-        weight_type=QuantType.QInt8,
-        calibrate_method=CalibrationMethod.MinMax,
-    )
+    try:
+        quantize_static(
+            str(fp32_model),
+            str(target),
+            None,
+            quant_format=QuantFormat.QDQ,
+            op_types_to_quantize=[*QUANTIZED_OPS, *MOVED_OPS],
+            nodes_to_quantize=convolution_layers(graph) + moves,
+            per_channel=True,
+            reduce_range=reduce_range,
+            activation_type=QuantType.QUInt8,
+            weight_type=QuantType.QInt8,
+            calibrate_method=CalibrationMethod.MinMax,
+            calibration_cache_path=str(cache),
+        )
+    finally:
+        cache.unlink(missing_ok=True)
 
 
 def _record(path: Path, report: QuantizationReport) -> None:
