@@ -106,15 +106,13 @@ def _write_qdq(fp32_model: Path, target: Path, calibration_images: Sequence[Path
     import onnx
 
     widened = target.with_name(f"widened-{target.name}")  # beside target: in the export's temporary folder
-    model = onnx.load(str(fp32_model))
-    widen_narrow_layers(model.graph)
-    onnx.save(model, str(widened))
+    nodes = _write_widened(fp32_model, widened)
     log.info("quantize: onnxruntime QDQ calibration on %d images", len(calibration_images))
     reader: Any = _Frames(calibration_images)
     root = logging.getLogger()
     root.addFilter(_not_the_preprocessing_hint)
     try:
-        _quantize_static(widened, target, reader, reduce_range=overflow_fix == OVERFLOW_FIX_ALL)
+        _quantize_static(widened, target, reader, nodes, reduce_range=overflow_fix == OVERFLOW_FIX_ALL)
     finally:
         root.removeFilter(_not_the_preprocessing_hint)
         widened.unlink()
@@ -122,6 +120,18 @@ def _write_qdq(fp32_model: Path, target: Path, calibration_images: Sequence[Path
     read_shapes_before_dequantize(model.graph)
     onnx.save(model, str(target))
     return sum(1 for node in model.graph.node if node.op_type == "QuantizeLinear")
+
+
+def _write_widened(fp32_model: Path, widened: Path) -> list[str]:
+    """Write `fp32_model` with its narrow layers widened (`export.widen_layers`) to `widened`; the names of the
+    nodes to quantize in it: `convolution_layers` and every MOVED_OPS node."""
+    import onnx
+
+    model = onnx.load(str(fp32_model))
+    widen_narrow_layers(model.graph)
+    onnx.save(model, str(widened))
+    moves = [node.name for node in model.graph.node if node.op_type in MOVED_OPS]
+    return convolution_layers(model.graph) + moves
 
 
 def read_shapes_before_dequantize(graph: Any) -> int:
@@ -168,15 +178,14 @@ def _calibrate(fp32_model: Path, reader: Any, cache: Path) -> None:
     its reductions (docs/export.md has the figures). And the moved tensors (MOVED_OPS) need no range of their own.
     """
     import onnxruntime as ort
-    from onnxruntime.quantization import CalibrationMethod, create_calibrator, save_tensors_data
+    from onnxruntime.quantization import MinMaxCalibrater, save_tensors_data
 
     with tempfile.TemporaryDirectory(prefix=".mrm-calibration-", dir=cache.parent) as folder:
-        calibrator = create_calibrator(
-            fp32_model,
-            list(QUANTIZED_OPS),
-            augmented_model_path=str(Path(folder) / "augmented.onnx"),
-            calibrate_method=CalibrationMethod.MinMax,
+        # `create_calibrator`'s MinMax defaults, without the session it would build only to be replaced
+        calibrator = MinMaxCalibrater(
+            fp32_model, list(QUANTIZED_OPS), augmented_model_path=str(Path(folder) / "augmented.onnx")
         )
+        calibrator.augment_graph()
         options = ort.SessionOptions()
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL  # as the calibrator's
         options.execution_order = ort.ExecutionOrder.PRIORITY_BASED
@@ -187,16 +196,16 @@ def _calibrate(fp32_model: Path, reader: Any, cache: Path) -> None:
         save_tensors_data(calibrator.compute_data(), cache)
 
 
-def _quantize_static(fp32_model: Path, target: Path, reader: Any, *, reduce_range: bool) -> None:
+def _quantize_static(
+    fp32_model: Path, target: Path, reader: Any, nodes: list[str], *, reduce_range: bool
+) -> None:
     """onnxruntime's static quantization with the settings of the module docstring (7-bit weights where
-    `reduce_range`), on `convolution_layers` and the MOVED_OPS only, calibrated by `_calibrate`."""
-    import onnx
+    `reduce_range`) on the nodes named `nodes` only (`convolution_layers` and the MOVED_OPS of the graph),
+    calibrated by `_calibrate`."""
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
     cache = target.with_name(f"ranges-{target.stem}.json")  # beside target: in the export's temporary folder
     _calibrate(fp32_model, reader, cache)
-    graph = onnx.load(str(fp32_model), load_external_data=False).graph
-    moves = [node.name for node in graph.node if node.op_type in MOVED_OPS]
     try:
         quantize_static(
             str(fp32_model),
@@ -204,7 +213,7 @@ def _quantize_static(fp32_model: Path, target: Path, reader: Any, *, reduce_rang
             None,
             quant_format=QuantFormat.QDQ,
             op_types_to_quantize=[*QUANTIZED_OPS, *MOVED_OPS],
-            nodes_to_quantize=convolution_layers(graph) + moves,
+            nodes_to_quantize=nodes,
             per_channel=True,
             reduce_range=reduce_range,
             activation_type=QuantType.QUInt8,
