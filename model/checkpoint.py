@@ -15,6 +15,7 @@ Writes are atomic (`model.atomic.atomic_path`), so an interrupted save never lea
 from __future__ import annotations
 
 import dataclasses
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +36,12 @@ class CheckpointError(ValueError):
 def save_checkpoint(
     path: Path, model: nn.Module, config: ModelConfig, *, step: int = 0, **extra: Any
 ) -> None:
-    """Atomically write `model`'s weights, its config, the step and any `extra` entries to `path`."""
+    """Atomically write `model`'s weights, its config, the step and any `extra` entries to `path`.
+
+    Raises `OSError` when the file cannot be written; `path` is then left as it was. A failed write (e.g. a
+    full disk), which torch reports as a `RuntimeError`, becomes an `OSError` with one line that names the
+    free space there, so callers handle every write failure alike.
+    """
     payload: dict[str, Any] = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -44,8 +50,15 @@ def save_checkpoint(
         "step": int(step),
         **extra,
     }
-    with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
+    try:
+        with atomic_path(path) as tmp:
+            torch.save(payload, tmp)
+    except RuntimeError as exc:  # how torch's zip writer reports a failed write
+        free_gib = shutil.disk_usage(Path(path).parent).free / 2**30
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise OSError(
+            f"cannot write checkpoint {path}: the write failed with {free_gib:.1f} GiB free there ({reason})"
+        ) from exc
 
 
 def read_checkpoint(path: Path) -> dict[str, Any]:

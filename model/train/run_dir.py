@@ -171,22 +171,26 @@ class Checkpoints:
         config: TrainConfig,
         device: torch.device,
     ) -> Path:
-        """Write the state after `step` updates; raises `NonFiniteError` for a non-finite weight."""
+        """Write the state after `step` updates; raises `NonFiniteError` for a non-finite weight and
+        `TrainingStopped` for a checkpoint that cannot be written (a full disk)."""
         for name, tensor in net.state_dict().items():
             if not bool(torch.isfinite(tensor).all()):
                 raise NonFiniteError(f"refusing to save a non-finite state at step {step} ({name})")
         path = self.path(step)
-        save_checkpoint(
-            path,
-            net,
-            net.config,
-            step=step,
-            optimizer=optimizer.state_dict(),
-            rng=rng_states(device),
-            train_config=dataclasses.asdict(config),
-            source=f"{PROG} step {step}",
-            trained=True,
-        )
+        try:
+            save_checkpoint(
+                path,
+                net,
+                net.config,
+                step=step,
+                optimizer=optimizer.state_dict(),
+                rng=rng_states(device),
+                train_config=dataclasses.asdict(config),
+                source=f"{PROG} step {step}",
+                trained=True,
+            )
+        except OSError as exc:
+            raise TrainingStopped(f"step {step} not saved: {exc}") from exc
         self.last_saved = path
         for _, old in list_checkpoints(self.folder)[: -self.keep]:
             old.unlink(missing_ok=True)

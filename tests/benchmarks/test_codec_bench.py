@@ -10,13 +10,13 @@ import pytest
 
 from benchmarks import codec as bench
 from service.maps.codec import encode_png16
-from tests.conftest import KITTI_LEFT
+from tests.conftest import KITTI_LEFT, ModuleDir
 from tests.tiny_onnx import write_tiny_model
 
 
 @pytest.fixture(scope="module")
-def model(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_tiny_model(tmp_path_factory.mktemp("codec") / "tiny.onnx", (64, 128), flip=True)
+def model(module_dir: ModuleDir) -> Path:
+    return write_tiny_model(module_dir("codec") / "tiny.onnx", (64, 128), flip=True)
 
 
 def test_every_step_is_measured_and_sized(model: Path) -> None:

@@ -11,13 +11,14 @@ from pathlib import Path
 import pytest
 
 from benchmarks import int8 as bench
+from tests.conftest import ModuleDir
 from tests.openvino_ep import requires_openvino
 from tests.tiny_onnx import write_tiny_model
 
 
 @pytest.fixture(scope="module")
-def model(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_tiny_model(tmp_path_factory.mktemp("int8bench") / "tiny.onnx", (64, 128), flip=True)
+def model(module_dir: ModuleDir) -> Path:
+    return write_tiny_model(module_dir("int8bench") / "tiny.onnx", (64, 128), flip=True)
 
 
 @requires_openvino

@@ -13,14 +13,14 @@ import pytest
 from benchmarks import int8_isa, interleaved
 from benchmarks.harness import DEFAULT_FRAME, read_frame
 from service.contract import CPU_EP
-from tests.conftest import KITTI_LEFT
+from tests.conftest import KITTI_LEFT, ModuleDir
 from tests.openvino_ep import SERVED_PROVIDER, requires_openvino
 from tests.tiny_onnx import tiny_disparity, write_tiny_model
 
 
 @pytest.fixture(scope="module")
-def model(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_tiny_model(tmp_path_factory.mktemp("interleaved") / "tiny.onnx", (64, 128), flip=True)
+def model(module_dir: ModuleDir) -> Path:
+    return write_tiny_model(module_dir("interleaved") / "tiny.onnx", (64, 128), flip=True)
 
 
 def test_interleaved_rows_and_ratios_come_from_the_samples(model: Path, tmp_path: Path, capsys) -> None:

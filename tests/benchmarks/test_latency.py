@@ -18,7 +18,7 @@ from benchmarks import latency as bench
 from service.engine.cpu import cpu_flags
 from service.engine.openvino import unavailable_reason
 from service.engine.session import available_cores
-from tests.conftest import KITTI_LEFT
+from tests.conftest import KITTI_LEFT, ModuleDir
 from tests.openvino_ep import OPENVINO_EXPECTED
 from tests.tiny_onnx import write_int8_wrapper, write_tiny_model
 
@@ -28,8 +28,8 @@ GFLOP_384x1280 = 242.98712832
 
 
 @pytest.fixture(scope="module")
-def models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    folder = tmp_path_factory.mktemp("bench")
+def models(module_dir: ModuleDir) -> dict[str, Path]:
+    folder = module_dir("bench")
     return {
         "flip": write_tiny_model(folder / "flip.onnx", NET_SIZE, flip=True, row_step=0.0),
         "noflip": write_tiny_model(folder / "noflip.onnx", NET_SIZE, flip=False, row_step=0.0),

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from benchmarks import profile as bench
-from tests.conftest import KITTI_LEFT
+from tests.conftest import KITTI_LEFT, ModuleDir
 from tests.openvino_ep import OPENVINO_EXPECTED
 
 NET_SIZE = (64, 128)
@@ -19,10 +19,10 @@ NETWORK_STAGES = ("pre-processing", "stem", "initial estimator", "warps", "corre
 
 
 @pytest.fixture(scope="module")
-def model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def model(module_dir: ModuleDir) -> Path:
     from export.onnx_export import export_model
 
-    path = tmp_path_factory.mktemp("profile") / "small.onnx"
+    path = module_dir("profile") / "small.onnx"
     export_model(path, checkpoint=None, net_size=NET_SIZE, verify_images=[KITTI_LEFT])
     return path
 

@@ -9,12 +9,13 @@ from pathlib import Path
 import pytest
 
 from benchmarks import throughput as bench
+from tests.conftest import ModuleDir
 from tests.tiny_onnx import write_tiny_model
 
 
 @pytest.fixture(scope="module")
-def model(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_tiny_model(tmp_path_factory.mktemp("throughput") / "tiny.onnx", (64, 128), flip=True)
+def model(module_dir: ModuleDir) -> Path:
+    return write_tiny_model(module_dir("throughput") / "tiny.onnx", (64, 128), flip=True)
 
 
 def test_both_modes_run_every_frame_and_the_ratio_is_the_medians(model: Path, tmp_path: Path) -> None:

@@ -15,7 +15,7 @@ import pytest
 from prometheus_client.parser import text_string_to_metric_families
 from tritonclient.grpc import service_pb2, service_pb2_grpc
 
-from tests.conftest import KITTI_LEFT, REPO
+from tests.conftest import KITTI_LEFT, REPO, ModuleDir
 from tests.service.conftest import free_port
 from tests.service.live import live_app, model_settings, wait_for
 from tests.tiny_onnx import write_tiny_model
@@ -28,9 +28,9 @@ PANELS = ("Request rate", "Latency", "Queue wait", "Stages", "Queue depth", "Err
 
 
 @pytest.fixture(scope="module")
-def exported(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, set[str]]]:
+def exported(module_dir: ModuleDir) -> Iterator[dict[str, set[str]]]:
     """Sample name -> label names, as a live server's /metrics lists them after REST and gRPC traffic."""
-    model = write_tiny_model(tmp_path_factory.mktemp("model") / "monoresmatch.onnx", (128, 256), flip=True)
+    model = write_tiny_model(module_dir("model") / "monoresmatch.onnx", (128, 256), flip=True)
     port = free_port()
     with live_app(model_settings(model, grpc_port=port)) as live:
         assert wait_for(lambda: httpx.get(f"{live.base_url}/readyz").status_code == 200, 60)

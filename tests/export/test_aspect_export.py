@@ -15,7 +15,7 @@ import pytest
 from PIL import Image
 
 from service.contract import UNTRAINED_WARNING
-from tests.conftest import KITTI_LEFT
+from tests.conftest import KITTI_LEFT, ModuleDir
 from tests.service.conftest import ready_server
 
 EXPORT = Path(sys.executable).with_name("mrm-export")
@@ -28,8 +28,8 @@ def _four_three_png() -> bytes:
 
 
 @pytest.fixture(scope="module")
-def four_three_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    folder = tmp_path_factory.mktemp("aspect")
+def four_three_model(module_dir: ModuleDir) -> Path:
+    folder = module_dir("aspect")
     (folder / "verify").mkdir()
     (folder / "verify" / "crop.png").write_bytes(_four_three_png())
     shutil.copy(KITTI_LEFT, folder / "verify" / KITTI_LEFT.name)

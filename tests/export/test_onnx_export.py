@@ -23,7 +23,7 @@ from export.cli import main
 from export.onnx_export import KITTI_BASELINE_M, KITTI_FOCAL_RATIO, ExportReport, export_model, read_rgb
 from model.checkpoint import load_checkpoint, save_checkpoint
 from model.network import ModelConfig, build_model
-from tests.conftest import KITTI_LEFT
+from tests.conftest import KITTI_LEFT, ModuleDir
 from tests.openvino_ep import requires_openvino
 
 NET_SIZE = (64, 128)
@@ -63,9 +63,9 @@ def run(session: ort.InferenceSession, batch: np.ndarray) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def trained_export(tmp_path_factory: pytest.TempPathFactory) -> tuple[ExportReport, Path]:
+def trained_export(module_dir: ModuleDir) -> tuple[ExportReport, Path]:
     """A checkpoint export (He-init weights marked trained, a train_config with its own camera), flip on."""
-    folder = tmp_path_factory.mktemp("export")
+    folder = module_dir("export")
     checkpoint = write_he_checkpoint(
         folder / "he.pt", trained=True, train_config={"baseline_m": 0.3, "focal_ratio": 0.8, "steps": 5}
     )

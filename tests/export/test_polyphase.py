@@ -16,7 +16,7 @@ from export.options import DECONV_FORMS, resolve_deconv
 from export.polyphase import PolyphaseDeconvReLU, phase_taps, phase_weights, polyphase_network
 from model.layers import DeconvReLU
 from service.contract import META_DECONV
-from tests.conftest import KITTI_LEFT
+from tests.conftest import KITTI_LEFT, ModuleDir
 from tests.export.test_onnx_export import he_init_network, write_he_checkpoint
 from tests.openvino_ep import OPENVINO_EXPECTED
 
@@ -75,10 +75,10 @@ def test_network_equals_the_original_and_keeps_module_names() -> None:
 
 
 @pytest.fixture(scope="module")
-def polyphase_export(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
+def polyphase_export(module_dir: ModuleDir):  # type: ignore[no-untyped-def]
     from export.onnx_export import export_model
 
-    folder = tmp_path_factory.mktemp("polyphase")
+    folder = module_dir("polyphase")
     checkpoint = write_he_checkpoint(folder / "he.pt")
     return export_model(
         folder / "poly.onnx",

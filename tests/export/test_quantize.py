@@ -43,7 +43,7 @@ from service.contract import (
 from service.engine.cpu import cpu_class, cpu_flags
 from service.engine.session import SessionConfig, load_session, resolve_precision
 from service.errors import ModelLoadError
-from tests.conftest import DATA
+from tests.conftest import DATA, ModuleDir
 from tests.export.test_onnx_export import write_he_checkpoint
 from tests.openvino_ep import requires_openvino
 
@@ -65,8 +65,8 @@ def _export(argv: list[str]) -> tuple[int, str]:
 
 
 @pytest.fixture(scope="module")
-def quantized(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, str]:
-    folder = tmp_path_factory.mktemp("quantize")
+def quantized(module_dir: ModuleDir) -> tuple[Path, Path, str]:
+    folder = module_dir("quantize")
     held_out = folder / "held_out"
     held_out.mkdir()
     for index, source in enumerate(HELD_OUT):

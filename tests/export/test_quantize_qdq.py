@@ -30,6 +30,7 @@ from model.checkpoint import load_checkpoint
 from service.contract import CPU_EP
 from service.engine.cpu import cpu_class, cpu_flags
 from service.engine.session import SessionConfig, load_session
+from tests.conftest import ModuleDir
 from tests.export.test_onnx_export import write_he_checkpoint
 from tests.export.test_quantize import ARGS, HELD_OUT, _export, printed_errors
 from tests.openvino_ep import OPENVINO_EXPECTED
@@ -52,8 +53,8 @@ def _random_int8(output: Path) -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def qdq(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, str]:
-    folder = tmp_path_factory.mktemp("qdq")
+def qdq(module_dir: ModuleDir) -> tuple[Path, Path, str]:
+    folder = module_dir("qdq")
     held_out = folder / "held_out"
     held_out.mkdir()
     for index, source in enumerate(HELD_OUT):

@@ -27,7 +27,7 @@ import pytest
 
 from benchmarks import latency as bench
 from service.contract import INPUT_NAME, OUTPUT_NAME
-from tests.conftest import DATA, KITTI_LEFT, KITTI_RIGHT
+from tests.conftest import DATA, KITTI_LEFT, KITTI_RIGHT, ModuleDir
 from tests.openvino_ep import requires_openvino
 
 pytestmark = pytest.mark.slow
@@ -44,14 +44,14 @@ THREADS = len(os.sched_getaffinity(0))
 
 
 @pytest.fixture(scope="module")
-def fp32_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def fp32_model(module_dir: ModuleDir) -> Path:
     from benchmarks.recipe import write_recipe_checkpoint
     from export.onnx_export import export_model
 
     missing = [p for p in (*CALIBRATION, *EVALUATION) if not p.is_file()]
     if missing:
         pytest.fail(f"real test data missing: {missing[0]}")
-    folder = tmp_path_factory.mktemp("precision")
+    folder = module_dir("precision")
     write_recipe_checkpoint(folder / "recipe.pt")
     path = folder / "fp32-noflip.onnx"
     export_model(

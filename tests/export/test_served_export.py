@@ -24,7 +24,7 @@ from PIL import Image
 from service.engine.session import CPU_EP, SessionConfig, load_session
 from service.http.app import create_app
 from service.settings import Settings
-from tests.conftest import KITTI_LEFT
+from tests.conftest import KITTI_LEFT, ModuleDir
 from tests.export.test_onnx_export import write_he_checkpoint
 from tests.openvino_ep import SERVED_PROVIDER
 from tests.service.conftest import start_server, wait_ready
@@ -35,9 +35,9 @@ EXPORT = Path(sys.executable).with_name("mrm-export")
 
 
 @pytest.fixture(scope="module")
-def exported(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def exported(module_dir: ModuleDir) -> Path:
     """`mrm-export --checkpoint he.pt --net-size 64x128`, verified by the exporter on one KITTI frame."""
-    folder = tmp_path_factory.mktemp("served")
+    folder = module_dir("served")
     (folder / "verify").mkdir()
     shutil.copy(KITTI_LEFT, folder / "verify" / KITTI_LEFT.name)
     checkpoint = write_he_checkpoint(folder / "he.pt", trained=True)

@@ -39,7 +39,7 @@ from export.weights_cli import main
 from export.weights_registry import BY_NAME, MODELS
 from model.checkpoint import read_checkpoint
 from model.tf_import.importer import expected_variables
-from tests.conftest import KITTI_LEFT, REPO
+from tests.conftest import KITTI_LEFT, REPO, ModuleDir
 from tests.model.tf_import.test_importer import DISP_TOL, STEP, TfNetwork
 from tests.openvino_ep import OPENVINO_EXPECTED
 from tests.oracles.postprocess_np import post_process_disparity
@@ -170,9 +170,9 @@ def _python(code: str, argument: str) -> None:
 
 
 @pytest.fixture(scope="module")
-def partial_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def partial_checkpoint(module_dir: ModuleDir) -> Path:
     """A TF1 checkpoint with one model variable (of the right shape) and one that is not the model's."""
-    folder = tmp_path_factory.mktemp("partial") / "CS_K"
+    folder = module_dir("partial") / "CS_K"
     folder.mkdir()
     name, variable = next(iter(expected_variables().items()))
     job = {
@@ -185,9 +185,9 @@ def partial_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def full_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+def full_checkpoint(module_dir: ModuleDir) -> Iterator[Path]:
     """All 110 variables with the golden recipe's values, written by TensorFlow as `main.py` does."""
-    folder = tmp_path_factory.mktemp("full") / "CS_K"
+    folder = module_dir("full") / "CS_K"
     folder.mkdir()
     code = "import sys; from tests.model.tf_import.test_importer import write_tf1_checkpoints as w; w(sys.argv[1])"
     _python(code, json.dumps([{"dir": str(folder), "variant": "full", "adam": False}]))

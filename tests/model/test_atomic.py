@@ -9,12 +9,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from model.atomic import atomic_path, write_bytes_atomic
 from model.checkpoint import read_checkpoint, save_checkpoint
 from model.disp_io import read_disparity_png, write_disparity_png
 from model.network import ModelConfig, build_model
+from tests.conftest import file_size_limit
 
 
 def test_failed_write_keeps_the_old_file(tmp_path: Path) -> None:
@@ -38,17 +38,15 @@ def test_new_file_gets_umask_permissions_and_parents(tmp_path: Path) -> None:
     np.testing.assert_array_equal(read_disparity_png(out), np.full((4, 5), 2.5, np.float32))
 
 
-def test_checkpoint_save_is_atomic(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_checkpoint_save_is_atomic(tmp_path: Path) -> None:
+    """A write that fails half-way (a 1 MiB file size limit: the kernel refuses the rest, as a full disk
+    would) raises `OSError` in one line and leaves the previous checkpoint, and no temporary file."""
     net = build_model()
     path = tmp_path / "ckpt.pt"
     save_checkpoint(path, net, ModelConfig(), step=3)
-
-    def broken_save(obj: object, f: object) -> None:
-        Path(str(f)).write_bytes(b"truncated")
-        raise OSError("disk full")
-
-    monkeypatch.setattr(torch, "save", broken_save)
-    with pytest.raises(OSError, match="disk full"):
+    with file_size_limit(1 << 20), pytest.raises(OSError) as raised:
         save_checkpoint(path, net, ModelConfig(), step=4)
+    assert str(raised.value).startswith(f"cannot write checkpoint {path}: the write failed with ")
+    assert "\n" not in str(raised.value) and "GiB free there" in str(raised.value)
     assert read_checkpoint(path)["step"] == 3
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt.pt"]

@@ -23,7 +23,7 @@ from export.onnx_export import read_rgb
 from export.wrapper import NEAREST_MAX_SHRINK, DisparityGraph, resize_to_network, resize_weights
 from model.network import NetworkOutput
 from model.postprocess import FlipBlend, ramp_masks, resize_disparity_to_input
-from tests.conftest import DATA, KITTI_LEFT
+from tests.conftest import DATA, KITTI_LEFT, ModuleDir
 from tests.oracles.postprocess_np import post_process_disparity
 
 NET_SIZE = (384, 1280)  # the stand-in costs nothing, so the default network size is used
@@ -109,8 +109,8 @@ def images() -> dict[str, np.ndarray]:
 
 
 @pytest.fixture(scope="module")
-def sessions(tmp_path_factory: pytest.TempPathFactory) -> dict[bool, ort.InferenceSession]:
-    folder = tmp_path_factory.mktemp("standin")
+def sessions(module_dir: ModuleDir) -> dict[bool, ort.InferenceSession]:
+    folder = module_dir("standin")
     return {flip: export_stand_in(folder / f"flip_{flip}.onnx", flip) for flip in (True, False)}
 
 

@@ -26,7 +26,7 @@ import pytest
 from fastapi.testclient import TestClient
 from PIL import Image
 
-from tests.conftest import DATA, KITTI_LEFT, REPO
+from tests.conftest import DATA, KITTI_LEFT, REPO, ModuleDir
 from tests.tiny_onnx import write_tiny_model
 
 NET_SIZE = (128, 256)  # the network input the model's metadata declares (the warm-up runs at it)
@@ -290,10 +290,10 @@ def ready_server(log_dir: Path, *args: str, env: dict[str, str] | None = None) -
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory, model_path: Path) -> Iterator[ServerProcess]:
+def server(module_dir: ModuleDir, model_path: Path) -> Iterator[ServerProcess]:
     """One ready `mrm-serve` on the real model (CPU provider, small upload limit, a bounded queue)."""
     with ready_server(
-        tmp_path_factory.mktemp("server"),
+        module_dir("server"),
         "--model",
         str(model_path),
         "--provider",

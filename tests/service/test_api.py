@@ -17,7 +17,7 @@ import service
 from service import DepthModel
 from service.errors import ImageError, ModelLoadError, UnsupportedImageError, UnsupportedParameterError
 from service.maps.pipeline import FocalSource
-from tests.conftest import REPO
+from tests.conftest import REPO, ModuleDir
 from tests.service.exif import F35, f35_px, jpeg_with_exif, kitti_rgb, shown_rgb, write_jpeg
 from tests.tiny_onnx import tiny_disparity, tiny_uncertainty, write_tiny_model
 
@@ -26,8 +26,8 @@ CAMERA_DOC = REPO / "docs" / "camera.md"
 
 
 @pytest.fixture(scope="module")
-def model(tmp_path_factory: pytest.TempPathFactory) -> DepthModel:
-    path = write_tiny_model(tmp_path_factory.mktemp("api") / "tiny.onnx", (384, 1280))
+def model(module_dir: ModuleDir) -> DepthModel:
+    path = write_tiny_model(module_dir("api") / "tiny.onnx", (384, 1280))
     return DepthModel.open(path, provider="cpu", threads=1)
 
 

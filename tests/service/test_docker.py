@@ -22,7 +22,7 @@ import httpx
 import pytest
 from PIL import Image
 
-from tests.conftest import KITTI_LEFT, REPO
+from tests.conftest import KITTI_LEFT, REPO, ModuleDir
 from tests.openvino_ep import SERVED_PRECISION, SERVED_PROVIDER
 from tests.service.conftest import free_port
 
@@ -207,9 +207,9 @@ def engine() -> Engine:
 
 
 @pytest.fixture(scope="module")
-def build_context(tmp_path_factory: pytest.TempPathFactory, model_path: Path) -> Path:
+def build_context(module_dir: ModuleDir, model_path: Path) -> Path:
     """The files git tracks or would track (not ignored), and the test model as models/monoresmatch.onnx."""
-    context = tmp_path_factory.mktemp("docker-context")
+    context = module_dir("docker-context")
     listed = _run(
         "git", "-C", str(REPO), "ls-files", "-z", "--cached", "--others", "--exclude-standard", timeout_s=60
     )

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from tests.conftest import KITTI_LEFT
+from tests.conftest import KITTI_LEFT, ModuleDir
 from tests.service.offline.conftest import run_predict
 from tests.tiny_onnx import write_tiny_model
 
@@ -19,8 +19,8 @@ HEIGHT, WIDTH = 120, 320
 
 
 @pytest.fixture(scope="module")
-def model(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_tiny_model(tmp_path_factory.mktemp("model") / "tiny.onnx")
+def model(module_dir: ModuleDir) -> Path:
+    return write_tiny_model(module_dir("model") / "tiny.onnx")
 
 
 def write_clip(path: Path) -> Path:
@@ -35,10 +35,10 @@ def write_clip(path: Path) -> Path:
 
 
 @pytest.fixture(scope="module")
-def truncated(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def truncated(module_dir: ModuleDir) -> Path:
     """The clip with the last three quarters of its frame data zeroed: the index (moov, written after the
     data) still declares 10 frames, and only the first decodes."""
-    folder = tmp_path_factory.mktemp("truncated")
+    folder = module_dir("truncated")
     data = bytearray(write_clip(folder / "whole.mp4").read_bytes())
     index = data.rfind(b"moov") - 4  # the moov box starts with its 4-byte size
     first_data = data.find(b"mdat") + 4

@@ -13,7 +13,7 @@ import pytest
 
 from service.maps.codec import colorize
 from service.offline.predict import main
-from tests.conftest import KITTI_LEFT
+from tests.conftest import KITTI_LEFT, ModuleDir
 from tests.tiny_onnx import tiny_disparity, write_tiny_model
 
 FPS = 10.0
@@ -22,15 +22,15 @@ HEIGHT, WIDTH = 120, 320
 
 
 @pytest.fixture(scope="module")
-def model(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_tiny_model(tmp_path_factory.mktemp("model") / "tiny.onnx")
+def model(module_dir: ModuleDir) -> Path:
+    return write_tiny_model(module_dir("model") / "tiny.onnx")
 
 
 @pytest.fixture(scope="module")
-def clip(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def clip(module_dir: ModuleDir) -> Path:
     """clip.mp4: 5 crops of the KITTI frame, each 12 px further right, at 10 frames/s."""
     kitti = cv2.imread(str(KITTI_LEFT))
-    path = tmp_path_factory.mktemp("clip") / "clip.mp4"
+    path = module_dir("clip") / "clip.mp4"
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), FPS, (WIDTH, HEIGHT))
     assert writer.isOpened()
     for k in range(FRAMES):

@@ -10,17 +10,17 @@ import numpy as np
 import pytest
 
 from service.maps.codec import colorize
-from tests.conftest import KITTI_LEFT
+from tests.conftest import KITTI_LEFT, ModuleDir
 from tests.tiny_onnx import tiny_disparity, write_tiny_model
 from tests.video.test_video import FPS, FRAMES, HEIGHT, WIDTH, predict, read_frames
 
 
 @pytest.fixture(scope="module")
-def fading_clip(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def fading_clip(module_dir: ModuleDir) -> Path:
     """fade.mp4: one KITTI crop, darker in each frame (brightness 1.0, 0.8, ... 0.2): each frame's own range
     differs from the clip's."""
     crop = cv2.imread(str(KITTI_LEFT))[200 : 200 + HEIGHT, :WIDTH].astype(np.float32)
-    path = tmp_path_factory.mktemp("fade") / "fade.mp4"
+    path = module_dir("fade") / "fade.mp4"
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), FPS, (WIDTH, HEIGHT))
     for k in range(FRAMES):
         writer.write(np.rint(crop * (1.0 - 0.2 * k)).astype(np.uint8))

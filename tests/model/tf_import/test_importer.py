@@ -36,7 +36,7 @@ from model.refinement import DisparityRefinement
 from model.tf_import import importer as tf_import
 from model.tf_import.names import read_variable_table
 from tests.conftest import GOLDEN as GOLDEN_DIR
-from tests.conftest import REPO
+from tests.conftest import REPO, ModuleDir
 
 TABLE_MD = GOLDEN_DIR / "tf_checkpoint_variables.md"
 GOLDEN = GOLDEN_DIR / "case_a_128x256.npz"
@@ -118,8 +118,8 @@ def _tf() -> Any:
 
 
 @pytest.fixture(scope="module")
-def tf_dirs(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Path]]:
-    root = tmp_path_factory.mktemp("tf_ckpt")
+def tf_dirs(module_dir: ModuleDir) -> Iterator[dict[str, Path]]:
+    root = module_dir("tf_ckpt")
     dirs = {v: root / v for v in ("full", "missing", "extra", "misshaped")}
     jobs = [{"dir": str(d), "variant": v, "adam": v == "full"} for v, d in dirs.items()]
     code = "import sys; from tests.model.tf_import.test_importer import write_tf1_checkpoints as w; w(sys.argv[1])"

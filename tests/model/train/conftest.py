@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from model.train.run_dir import LOG_COLUMNS
-from tests.conftest import DATA
+from tests.conftest import DATA, ModuleDir
 
 KITTI = DATA / "kitti2015_stereo_sample" / "training"
 PAIR = ("image_2/000046_10.png", "image_3/000046_10.png")
@@ -41,9 +41,9 @@ def imread(path: Path, flags: int) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def proxies(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def proxies(module_dir: ModuleDir) -> Path:
     """Left and right SGBM proxies of the pair (the right one on the flipped, swapped pair) and a list."""
-    root = tmp_path_factory.mktemp("proxies")
+    root = module_dir("proxies")
     left, right = (imread(KITTI / p, cv2.IMREAD_COLOR) for p in PAIR)
     disp_left = sgbm_disparity_px(left, right)
     disp_right = sgbm_disparity_px(right[:, ::-1].copy(), left[:, ::-1].copy())[:, ::-1]

@@ -27,6 +27,7 @@ from model.train.cli import main
 from model.train.config import TrainConfig
 from model.train.loop import learning_rate
 from model.train.run_dir import LOG_COLUMNS
+from tests.conftest import ModuleDir, file_size_limit
 from tests.model.train.conftest import (
     PAIR,
     SMALL,
@@ -84,10 +85,10 @@ STEPS, SAVE_EVERY = 24, 8
 
 
 @pytest.fixture(scope="module")
-def trained_run(proxies: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+def trained_run(proxies: Path, module_dir: ModuleDir) -> Path:
     """24 steps, batch 1, lr 1e-4 halved after step 12, checkpoints every 8 steps, 2 kept."""
     torch.set_num_threads(max(1, min(4, os.cpu_count() or 1)))
-    run = tmp_path_factory.mktemp("train") / "run"
+    run = module_dir("train") / "run"
     argv = args_for(proxies, run, *SMALL, "--batch-size", "1", "--steps", str(STEPS), "--lr-halve-at", "12")
     assert main([*argv, "--save-every", str(SAVE_EVERY), "--keep", "2", "--log-every", "4"]) == 0
     return run
@@ -197,6 +198,23 @@ def test_non_finite_loss_stops_without_applying_the_step(
     assert "non-finite loss at step 3 (total=nan, proxy=nan)" in line
     assert f"last good checkpoint: {run / 'checkpoints' / 'step_0000002.pt'}" in line
     assert checkpoint_steps(run) == [1, 2] and [int(r["step"]) for r in read_log(run)] == [1, 2]
+
+
+@pytest.mark.slow
+def test_a_checkpoint_that_cannot_be_written_stops_the_run_in_one_line(
+    proxies: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The disk fills at the first save (a 64 MiB file size limit; a checkpoint is ~0.5 GB): exit 1 with one
+    line naming the step and the free space, and no checkpoint or temporary file left behind."""
+    run = tmp_path / "run"
+    argv = args_for(proxies, run, *TINY, "--batch-size", "1", "--steps", "3", "--save-every", "1")
+    with file_size_limit(64 << 20):
+        status = main(argv)
+    line = one_line(capsys.readouterr().err)
+    assert status == 1
+    assert "step 1 not saved: cannot write checkpoint" in line and "GiB free there" in line
+    assert "last good checkpoint: none" in line
+    assert list((run / "checkpoints").iterdir()) == []
 
 
 @pytest.mark.slow

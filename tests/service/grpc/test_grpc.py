@@ -26,7 +26,7 @@ from service.engine.metrics import STAGES
 from service.engine.session import DepthSession
 from service.http.app import load_configured_session
 from service.settings import Settings
-from tests.conftest import KITTI_LEFT
+from tests.conftest import KITTI_LEFT, ModuleDir
 from tests.service.conftest import SERVE, ServerProcess, free_port, ready_server
 from tests.service.live import Gate, live_app, metric_value, model_settings, wait_for
 
@@ -36,13 +36,11 @@ MAX_PIXELS = 600_000  # the KITTI frame (465,750 px) fits; an 800x800 image does
 
 
 @pytest.fixture(scope="module")
-def grpc_server(
-    tmp_path_factory: pytest.TempPathFactory, model_path: Path
-) -> Iterator[tuple[ServerProcess, str]]:
+def grpc_server(module_dir: ModuleDir, model_path: Path) -> Iterator[tuple[ServerProcess, str]]:
     """A ready `mrm-serve` with gRPC on a free port; yields the process and the gRPC address."""
     port = free_port()
     with ready_server(
-        tmp_path_factory.mktemp("grpc"),
+        module_dir("grpc"),
         *("--model", str(model_path), "--provider", "cpu", "--max-upload-bytes", str(UPLOAD_LIMIT)),
         *("--max-pixels", str(MAX_PIXELS), "--max-concurrency", "1", "--queue-size", "2"),
         env={"MRM_GRPC_PORT": str(port)},

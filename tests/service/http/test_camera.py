@@ -17,6 +17,7 @@ import tritonclient.http as triton
 
 from service.contract import UNTRAINED_WARNING
 from service.maps.pointcloud import PLY_VERTEX_DTYPE
+from tests.conftest import ModuleDir
 from tests.service.conftest import ServerProcess, ready_server
 from tests.service.exif import F35, PLANE_CM, PLANE_PX, f35_px, jpeg_with_exif, kitti_rgb, shown_rgb
 from tests.service.maps.test_exif import BROKEN
@@ -28,8 +29,8 @@ FOUR_THREE = (100, 0, 600, 375)  # a 500 x 375 crop of the KITTI frame
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
-    folder = tmp_path_factory.mktemp("camera")
+def server(module_dir: ModuleDir) -> Iterator[ServerProcess]:
+    folder = module_dir("camera")
     model = write_tiny_model(folder / "kitti_net.onnx", KITTI_NET, flip=True)
     with ready_server(folder, "--model", str(model), "--provider", "cpu", "--threads", "1") as proc:
         yield proc

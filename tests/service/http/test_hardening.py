@@ -32,6 +32,7 @@ from service.http.app import create_app
 from service.http.server import ResourceErrorFilter, connection_cap
 from service.maps.codec import decode_image
 from service.settings import Settings
+from tests.conftest import ModuleDir
 from tests.service.conftest import (
     SERVE,
     ServerProcess,
@@ -63,7 +64,7 @@ def client(model_path: Path) -> Iterator[TestClient]:
 
 
 @pytest.fixture(scope="module")
-def guarded(tmp_path_factory: pytest.TempPathFactory, model_path: Path) -> Iterator[ServerProcess]:
+def guarded(module_dir: ModuleDir, model_path: Path) -> Iterator[ServerProcess]:
     """`mrm-serve` with short header/body/keep-alive timeouts and a cap of 8 connections."""
     env = {
         "MRM_HEADER_TIMEOUT_S": "1.5",
@@ -72,7 +73,7 @@ def guarded(tmp_path_factory: pytest.TempPathFactory, model_path: Path) -> Itera
         "MRM_MAX_CONNECTIONS": "8",
     }
     with ready_server(
-        tmp_path_factory.mktemp("guarded"), "--model", str(model_path), "--provider", "cpu", env=env
+        module_dir("guarded"), "--model", str(model_path), "--provider", "cpu", env=env
     ) as proc:
         yield proc
 

@@ -22,6 +22,7 @@ from service.maps.codec import encode_png16
 from service.maps.pointcloud import Intrinsics, point_cloud
 from service.maps.quantity import disparity_to_depth
 from service.params import FOCAL_PX, MAX_DEPTH_M, PRINCIPAL_POINT_PX
+from tests.conftest import ModuleDir
 from tests.service.conftest import ServerProcess, ready_server, start_server
 from tests.service.live import png_bytes, read_all
 
@@ -39,10 +40,10 @@ def strict_json(text: str | bytes) -> Any:
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory, model_path: Path) -> Iterator[ServerProcess]:
+def server(module_dir: ModuleDir, model_path: Path) -> Iterator[ServerProcess]:
     """`mrm-serve` with JSON logs (a stray stderr line breaks them) and a 64 KiB output cap."""
     with ready_server(
-        tmp_path_factory.mktemp("probes"),
+        module_dir("probes"),
         *("--model", str(model_path), "--provider", "cpu", "--threads", "1"),
         env={"MRM_LOG_FORMAT": "json", "MRM_MAX_OUTPUT_BYTES": str(64 * 1024)},
     ) as proc:

@@ -20,13 +20,14 @@ from schemathesis import APIOperation
 from schemathesis.checks import not_a_server_error
 from schemathesis.specs.openapi.checks import content_type_conformance, response_schema_conformance
 
+from tests.conftest import ModuleDir
 from tests.service.conftest import ServerProcess, ready_server
 
 
 @pytest.fixture(scope="module")
-def live_server(tmp_path_factory: pytest.TempPathFactory, model_path: Path) -> Iterator[ServerProcess]:
+def live_server(module_dir: ModuleDir, model_path: Path) -> Iterator[ServerProcess]:
     with ready_server(
-        tmp_path_factory.mktemp("schema"),
+        module_dir("schema"),
         "--model",
         str(model_path),
         "--provider",

@@ -19,7 +19,7 @@ import tritonclient.http as triton
 from PIL import Image
 from tritonclient.utils import InferenceServerException
 
-from tests.conftest import KITTI_LEFT
+from tests.conftest import KITTI_LEFT, ModuleDir
 from tests.service.conftest import (
     ServerProcess,
     png_bomb_header,
@@ -34,10 +34,10 @@ MAX_PIXELS = 600_000  # the KITTI frame (465,750 px) fits; an 800x800 image does
 
 
 @pytest.fixture(scope="module")
-def v2_server(tmp_path_factory: pytest.TempPathFactory, model_path: Path) -> Iterator[ServerProcess]:
+def v2_server(module_dir: ModuleDir, model_path: Path) -> Iterator[ServerProcess]:
     """A ready `mrm-serve` (CPU provider, JSON logs, a 1-run + 1-waiting queue, a small pixel cap)."""
     with ready_server(
-        tmp_path_factory.mktemp("v2"),
+        module_dir("v2"),
         *("--model", str(model_path), "--provider", "cpu", "--max-upload-bytes", str(UPLOAD_LIMIT)),
         *("--max-pixels", str(MAX_PIXELS), "--max-concurrency", "1", "--queue-size", "1"),
         env={"MRM_LOG_FORMAT": "json", "MRM_DOCS": "true"},

@@ -24,6 +24,7 @@ from service.maps.pipeline import (
 )
 from service.maps.pointcloud import PLY_VERTEX_DTYPE
 from service.maps.quantity import Quantity
+from tests.conftest import ModuleDir
 from tests.service.exif import F35, PLANE_CM, PLANE_PX, f35_px, jpeg_with_exif, kitti_rgb, shown_rgb
 from tests.tiny_onnx import tiny_disparity, write_tiny_model
 
@@ -35,8 +36,8 @@ DEPTH_NPY = MapRequest(Quantity.DEPTH, OutputFormat.NPY)
 
 
 @pytest.fixture(scope="module")
-def kitti_session(tmp_path_factory: pytest.TempPathFactory) -> DepthSession:
-    path = write_tiny_model(tmp_path_factory.mktemp("model") / "tiny.onnx", KITTI_NET)
+def kitti_session(module_dir: ModuleDir) -> DepthSession:
+    path = write_tiny_model(module_dir("model") / "tiny.onnx", KITTI_NET)
     return load_session(path, SessionConfig(provider="cpu", threads=1))
 
 

@@ -20,7 +20,7 @@ from service.http.app import create_app
 from service.maps.pointcloud import Intrinsics, point_cloud
 from service.offline.predict import main as predict_main
 from service.settings import Settings
-from tests.conftest import KITTI_LEFT
+from tests.conftest import KITTI_LEFT, ModuleDir
 from tests.service.conftest import wait_ready
 from tests.tiny_onnx import tiny_disparity, tiny_uncertainty, write_tiny_model
 
@@ -76,8 +76,8 @@ def client(model_path: Path) -> Iterator[TestClient]:
 
 
 @pytest.fixture(scope="module")
-def noflip_client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
-    path = write_tiny_model(tmp_path_factory.mktemp("noflip") / "noflip.onnx", flip=False)
+def noflip_client(module_dir: ModuleDir) -> Iterator[TestClient]:
+    path = write_tiny_model(module_dir("noflip") / "noflip.onnx", flip=False)
     with TestClient(create_app(Settings(model_path=path, provider="cpu"))) as test_client:
         wait_ready(test_client)
         yield test_client
