@@ -145,14 +145,19 @@ def _sample_horizontal(img: Tensor, offset_px: Tensor) -> Tensor:
     # x in [0, W-1) <=> x0 in [0, W-2]; tested as "clamping leaves x0 alone" (a two-sided Clip and an Equal:
     # OpenVINO takes neither int64 LessOrEqual nor a one-sided int64 Clip, and would split the graph).
     x0_safe = x0.clamp(0, width - 2)
-    inside = (x0_safe == x0).to(frac.dtype)
+    # The last row is 0: the same clamp test on the row index, so no slice and pad of the output is needed.
+    rows = torch.arange(height, device=img.device, dtype=torch.int64).view(1, 1, height, 1)
+    not_last = (rows.clamp(0, height - 2) == rows).to(frac.dtype)
+    inside = (x0_safe == x0).to(frac.dtype) * not_last
     row_start = torch.arange(batch * height, device=img.device, dtype=torch.int64).view(batch, 1, height, 1)
     flat0 = (row_start * width + x0_safe).reshape(-1)  # (B*H*W,) into the channels-last pixel rows
     pixels = img.permute(0, 2, 3, 1).reshape(batch * height * width, channels)
+    # The 0/1 mask goes into the two per-pixel weights (B*H*W, 1), not onto the (B*H*W, C) result: the same
+    # values (a product with 1 or 0 is exact) with one full-size product fewer.
+    inside = inside.reshape(-1, 1)
     frac = frac.reshape(-1, 1)
-    out = (1.0 - frac) * pixels[flat0] + frac * pixels[flat0 + 1]  # (B*H*W, C)
-    out = (out * inside.reshape(-1, 1)).view(batch, height, width, channels).permute(0, 3, 1, 2)
-    return F.pad(out[:, :, :-1], (0, 0, 0, 1)).to(img.dtype)  # the zero last row
+    out = ((1.0 - frac) * inside) * pixels[flat0] + (frac * inside) * pixels[flat0 + 1]  # (B*H*W, C)
+    return out.view(batch, height, width, channels).permute(0, 3, 1, 2).to(img.dtype)
 
 
 def warp_left(img: Tensor, disp_px: Tensor) -> Tensor:

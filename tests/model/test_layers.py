@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import io
 import math
 
 import numpy as np
@@ -358,3 +359,34 @@ def test_warp_of_nan_disparity_is_nan_not_an_index_error() -> None:
     out = warp_left(img, disp)
     assert torch.isnan(out[0, :, 0, 3]).all()
     assert torch.isfinite(out[0, :, 1:]).all()
+
+
+def test_warp_graph_masks_its_borders_without_slice_pad_or_a_third_full_size_product() -> None:
+    """The exported warp: the last row and the out-of-image columns are zeroed by the per-pixel weights, so the
+    graph has no Slice or Pad, and only the two interpolation products run on (pixels, C) tensors."""
+    import onnx
+
+    class Warp(torch.nn.Module):
+        def forward(self, img: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
+            return warp_right(img, disp)
+
+    buffer = io.BytesIO()
+    axes = {2: "h", 3: "w"}
+    torch.onnx.export(
+        Warp(),
+        (torch.rand(1, 4, 6, 10), torch.rand(1, 1, 6, 10)),
+        buffer,
+        opset_version=17,
+        dynamo=False,
+        input_names=["img", "disp"],
+        dynamic_axes={"img": axes, "disp": axes},
+    )
+    graph = onnx.load_from_string(buffer.getvalue()).graph
+    ops = [node.op_type for node in graph.node]
+    assert "Slice" not in ops and "Pad" not in ops
+    channels_last = {n.output[0] for n in graph.node if n.op_type == "Transpose"}
+    pixel_rows = {n.output[0] for n in graph.node if n.op_type == "Reshape" and n.input[0] in channels_last}
+    gathered = {n.output[0] for n in graph.node if n.op_type == "Gather" and n.input[0] in pixel_rows}
+    assert len(gathered) == 2
+    products = [n for n in graph.node if n.op_type == "Mul" and set(n.input) & gathered]
+    assert len(products) == 2
