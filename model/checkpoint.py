@@ -23,6 +23,7 @@ import torch
 from torch import nn
 
 from model.atomic import atomic_path
+from model.cli_common import first_line
 from model.network import ModelConfig, MonoResMatch, build_model
 
 FORMAT = "monoresmatch-checkpoint"
@@ -55,9 +56,9 @@ def save_checkpoint(
             torch.save(payload, tmp)
     except RuntimeError as exc:  # how torch's zip writer reports a failed write
         free_gib = shutil.disk_usage(Path(path).parent).free / 2**30
-        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
         raise OSError(
-            f"cannot write checkpoint {path}: the write failed with {free_gib:.1f} GiB free there ({reason})"
+            f"cannot write checkpoint {path}: the write failed with {free_gib:.1f} GiB free there "
+            f"({first_line(exc)})"
         ) from exc
 
 

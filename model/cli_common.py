@@ -20,6 +20,13 @@ class CliError(Exception):
         self.exit_code = exit_code
 
 
+def first_line(exc: BaseException) -> str:
+    """The first line of `exc`'s message, surrounding whitespace removed ("" for an empty message): what a
+    one-line error keeps of a library's multi-line exception."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else ""
+
+
 class OneLineArgumentParser(argparse.ArgumentParser):
     """argparse that reports bad arguments as a single line (`prog: error: reason`) instead of usage + error."""
 

@@ -1,5 +1,5 @@
 """Shared test fixtures: the sample data the repository carries in `tests/data` (see its README), and the
-module-scoped scratch folders (`module_dir`), and a real write failure (`file_size_limit`)."""
+module-scoped scratch folders (`module_dir`), and a real write failure (`limit_file_size`, `file_size_limit`)."""
 
 from __future__ import annotations
 
@@ -40,14 +40,20 @@ def module_dir(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ModuleDir]:
         shutil.rmtree(folder, ignore_errors=True)
 
 
+def limit_file_size(limit_bytes: int) -> None:
+    """From now on, this process's writes past `limit_bytes` of a file fail (RLIMIT_FSIZE, EFBIG), as on a
+    full disk: the kernel refuses them, nothing is mocked. SIGXFSZ is ignored so the write returns the error
+    instead of killing the process. Also a `preexec_fn` for a child process."""
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
+
+
 @contextmanager
 def file_size_limit(limit_bytes: int) -> Iterator[None]:
-    """Inside the block, this process's writes past `limit_bytes` of a file fail (RLIMIT_FSIZE, EFBIG), as
-    on a full disk: the kernel refuses them, nothing is mocked. SIGXFSZ is ignored so the write returns the
-    error instead of killing the process."""
+    """`limit_file_size` inside the block only: the previous limit and SIGXFSZ handler are restored after."""
     old = resource.getrlimit(resource.RLIMIT_FSIZE)
-    previous = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-    resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, old[1]))
+    previous = signal.getsignal(signal.SIGXFSZ)
+    limit_file_size(limit_bytes)
     try:
         yield
     finally:

@@ -35,7 +35,7 @@ from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 from model.checkpoint import check_state_dict, model_config_from, read_checkpoint
-from model.cli_common import CliError
+from model.cli_common import CliError, first_line
 from model.losses import LOSS_TERMS, LossConfig, MonoResMatchLoss
 from model.network import ModelConfig, MonoResMatch, NetworkOutput, build_model
 from model.train.config import ADAM_BETAS, ADAM_EPS, TrainConfig
@@ -136,8 +136,7 @@ def train_step(
     try:
         losses, output = _forward_backward(trainee, batch, step)
     except RuntimeError as exc:  # e.g. CUDA out of memory, or a diverged state breaking a warp
-        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        raise TrainingStopped(f"step {step} failed: {type(exc).__name__}: {reason}") from exc
+        raise TrainingStopped(f"step {step} failed: {type(exc).__name__}: {first_line(exc)}") from exc
     trainee.optimizer.step()
     return losses, output
 

@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import io
 import os
-import resource
-import signal
 import struct
 import subprocess
 import sys
@@ -21,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.conftest import limit_file_size
 from tests.export.test_weights import NAME, FakeServer, assert_one_line_failure, files_under, run_fetch
 
 WEIGHTS_CLI = Path(sys.executable).with_name("mrm-weights")
@@ -146,17 +145,13 @@ def test_a_write_failure_while_unpacking_names_the_archive(tmp_path: Path) -> No
     path = tmp_path / "fits.zip"
     path.write_bytes(_zip({"CS_K/model-1.data-00000-of-00001": bytes(4 << 20)}))
 
-    def limit_file_size() -> None:
-        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # EFBIG instead of being killed
-        resource.setrlimit(resource.RLIMIT_FSIZE, (1 << 20, 1 << 20))
-
     done = subprocess.run(
         [str(WEIGHTS_CLI), "fetch", NAME, "--source", str(path), "--output-dir", str(tmp_path / "models")],
         capture_output=True,
         text=True,
         timeout=300,
         env={**os.environ, "XDG_CACHE_HOME": str(tmp_path / "xdg")},
-        preexec_fn=limit_file_size,
+        preexec_fn=lambda: limit_file_size(1 << 20),
     )
     assert done.returncode == 1, done.stderr
     last = done.stderr.strip().splitlines()[-1]
