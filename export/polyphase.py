@@ -5,15 +5,18 @@ A `model.layers.DeconvReLU` (k, s) in {(4, 2), (8, 4)} with padding p = (k - s) 
 2x2 convolution of its input: output row o = s*q + r takes kernel row t = s*m + r + p from input row q - m, and
 0 <= t < k leaves two adjacent m for every phase of both kernels (`export.subpixel` derives the same taps).
 So the layer is s * s convolutions C_in -> C_out with 2x2 kernels, each zero-padded by one row and one column
-on the sides its taps reach (ONNX `Conv` pads, asymmetric), then ReLU, then the phases interleaved: the s
-column phases of a row phase stacked on a new last axis (output column s*p + rx), the s row phases stacked
-between rows and columns (output row s*q + ry). The same sums in another order: equal to float rounding.
+on the sides its taps reach (ONNX `Conv` pads, asymmetric), then ReLU, then the phases interleaved in NHWC:
+each phase reordered to (B, H, W, C), the s column phases of a row phase stacked before the channels (output
+column s*p + rx), the s row phases stacked between rows and columns (output row s*q + ry), and the result
+reordered back to NCHW. The same sums in another order: equal to float rounding.
 
 Why: the same multiply-adds as the deconvolution (s * s phases x 4 taps = k * k), unlike the sub-pixel
 formulation's 3x3 convolution (2.25x), all of them in plain convolutions, which onnxruntime's CPU EP runs in
 its NCHWc kernels and its QDQ int8 route fuses into `QLinearConv`; the CPU EP runs `ConvTranspose` in fp32
 only. The interleave is two stacks (`Unsqueeze` + `Concat`), not `Concat` + `DepthToSpace` (a 6-D transpose),
-which took the CPU EP about three times as long. ReLU before the interleave is the same function (a permutation
+which took the CPU EP about three times as long. In NHWC, because the CPU EP runs its int8 convolutions in
+NHWC: the reorders written here cancel against the ones it inserts around them, and every stack copies whole
+pixels (C values) instead of single values. ReLU before the interleave is the same function (a permutation
 commutes with it). On OpenVINO the transposed form is faster: `export.options.resolve_deconv` picks per
 runtime, docs/export.md#polyphase-deconvolutions has the figures.
 """
@@ -107,11 +110,10 @@ class PolyphaseDeconvReLU(nn.Module):
             F.relu(_PaddedConv.apply(x, self.weight[n], self.bias, pads)) for n, pads in enumerate(self.pads)
         ]  # s*s x (B, C_out, H, W), phase ry * s + rx
         c = self.bias.shape[0]
-        rows = [
-            torch.stack(phases[ry * s : (ry + 1) * s], dim=-1).reshape(-1, c, h, w * s) for ry in range(s)
-        ]
-        y = torch.stack(rows, dim=3)  # (B, C_out, H, s, W*s): output row s*q + ry, column s*p + rx
-        return y.reshape(-1, c, h * s, w * s)  # (B, C_out, H*s, W*s)
+        nhwc = [phase.permute(0, 2, 3, 1) for phase in phases]  # s*s x (B, H, W, C_out)
+        rows = [torch.stack(nhwc[ry * s : (ry + 1) * s], dim=3).reshape(-1, h, w * s, c) for ry in range(s)]
+        y = torch.stack(rows, dim=2)  # (B, H, s, W*s, C_out): output row s*q + ry, column s*p + rx
+        return y.reshape(-1, h * s, w * s, c).permute(0, 3, 1, 2)  # (B, C_out, H*s, W*s)
 
 
 def polyphase_network(network: nn.Module) -> nn.Module:

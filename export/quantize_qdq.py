@@ -16,10 +16,11 @@ Why those operators: with the sums and ReLUs quantized, consecutive convolutions
 instead of dequantizing to fp32, adding or rectifying and quantizing again; and a `Transpose`, `Reshape`,
 `Gather` or `Slice` of a quantized tensor (the warps' pixel gathers, the reorders) moves it as uint8, with its
 scale, so exactly (`quantize_static` leaves those of fp32 tensors alone). The layers with 1 or 2 output channels
-are quantized widened to 16 (`export.widen_layers`: the same numbers, faster int8 kernels). Quantizing the concatenations as well took
-longer (docs/benchmarks.md has the figures). The deconvolutions are quantized when the fp32 export wrote
-them as polyphase convolutions (`export.polyphase`, what `mrm-export --deconv auto` does for this backend); a
-`ConvTranspose` runs in fp32 on the CPU EP. Every `Shape` of a dequantized tensor reads the quantized tensor
+are quantized widened to 16 (`export.widen_layers`: the same numbers, faster int8 kernels). The deconvolutions
+are quantized when the fp32 export wrote them as polyphase convolutions (`export.polyphase`, what `mrm-export
+--deconv auto` does for this backend; a `ConvTranspose` runs in fp32 on the CPU EP), and so are the stacks of
+their interleaves, with one range for all of a deconvolution's phases (`polyphase_interleaves`), so that they
+are uint8 copies; other concatenations stay fp32 (quantizing them took longer: docs/benchmarks.md). Every `Shape` of a dequantized tensor reads the quantized tensor
 instead (`read_shapes_before_dequantize`): the same shape, without dequantizing a whole tensor to read it.
 
 Checks as `export.quantize`: the file passes the service's contract on the CPU EP, and the int8 disparity on the
@@ -34,6 +35,7 @@ import logging
 import os
 import tempfile
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +65,11 @@ QDQ_PRESET = "onnxruntime-qdq-minmax"
 QUANTIZED_OPS = ("Conv", "Add", "Relu")
 #: The data movements that move a quantized tensor as uint8 (module docstring).
 MOVED_OPS = ("Transpose", "Reshape", "Gather", "Slice")
+#: The stacking operators of a polyphase interleave, quantized in the interleaves only (`polyphase_interleaves`).
+INTERLEAVE_OPS = ("Unsqueeze", "Concat")
+#: What may stand between a phase's ReLU or a stack and the `Unsqueeze` that stacks it: the reorder to NHWC and
+#: the merge of a stack's axes (`export.polyphase`), the `Slice` of a widened layer (`export.widen_layers`).
+_STACK_MOVES = ("Transpose", "Reshape", "Slice")
 
 
 def qdq_tag(overflow_fix: str) -> str:
@@ -106,13 +113,15 @@ def _write_qdq(fp32_model: Path, target: Path, calibration_images: Sequence[Path
     import onnx
 
     widened = target.with_name(f"widened-{target.name}")  # beside target: in the export's temporary folder
-    nodes = _write_widened(fp32_model, widened)
+    nodes, interleaves = _write_widened(fp32_model, widened)
     log.info("quantize: onnxruntime QDQ calibration on %d images", len(calibration_images))
     reader: Any = _Frames(calibration_images)
     root = logging.getLogger()
     root.addFilter(_not_the_preprocessing_hint)
     try:
-        _quantize_static(widened, target, reader, nodes, reduce_range=overflow_fix == OVERFLOW_FIX_ALL)
+        _quantize_static(
+            widened, target, reader, nodes, interleaves, reduce_range=overflow_fix == OVERFLOW_FIX_ALL
+        )
     finally:
         root.removeFilter(_not_the_preprocessing_hint)
         widened.unlink()
@@ -122,16 +131,19 @@ def _write_qdq(fp32_model: Path, target: Path, calibration_images: Sequence[Path
     return sum(1 for node in model.graph.node if node.op_type == "QuantizeLinear")
 
 
-def _write_widened(fp32_model: Path, widened: Path) -> list[str]:
+def _write_widened(fp32_model: Path, widened: Path) -> tuple[list[str], list[Interleave]]:
     """Write `fp32_model` with its narrow layers widened (`export.widen_layers`) to `widened`; the names of the
-    nodes to quantize in it: `convolution_layers` and every MOVED_OPS node."""
+    nodes to quantize in it (`convolution_layers`, every MOVED_OPS node, the interleaves' stacking nodes) and
+    its polyphase interleaves."""
     import onnx
 
     model = onnx.load(str(fp32_model))
     widen_narrow_layers(model.graph)
     onnx.save(model, str(widened))
     moves = [node.name for node in model.graph.node if node.op_type in MOVED_OPS]
-    return convolution_layers(model.graph) + moves
+    interleaves = polyphase_interleaves(model.graph)
+    stacks = [name for interleave in interleaves for name in interleave.nodes]
+    return convolution_layers(model.graph) + moves + stacks, interleaves
 
 
 def read_shapes_before_dequantize(graph: Any) -> int:
@@ -168,9 +180,76 @@ def convolution_layers(graph: Any) -> list[str]:
     return [node.name for node in graph.node if node.name in layers]
 
 
-def _calibrate(fp32_model: Path, reader: Any, cache: Path) -> None:
-    """MinMax ranges of the tensors of `fp32_model`'s QUANTIZED_OPS over `reader`'s frames, written to `cache`
-    (onnxruntime's calibration cache, which `quantize_static` reads instead of calibrating itself).
+@dataclass(frozen=True)
+class Interleave:
+    """One polyphase interleave of a graph (`export.polyphase`): `tensors`, its phases' ReLU outputs and its
+    `Concat`s' outputs, which get one quantization range; `nodes`, its `Unsqueeze` and `Concat` nodes."""
+
+    tensors: tuple[str, ...]
+    nodes: tuple[str, ...]
+
+
+def polyphase_interleaves(graph: Any) -> list[Interleave]:
+    """The polyphase interleaves of `graph` (an `onnx.GraphProto`): every outermost `Concat` whose inputs are all
+    `Unsqueeze`s of ReLU outputs or of such stacks, through `_STACK_MOVES` only.
+
+    Why: the phases of one deconvolution quantized with one range (their union: the range of the interleaved
+    tensor, which the next layer's quantization already takes) stack as uint8 in onnxruntime's `QLinearConcat`,
+    a copy when its inputs' scales equal its output's, instead of dequantizing s*s phases to fp32 to stack them."""
+    producers = {output: node for node in graph.node for output in node.output}
+    trees = {}
+    for node in graph.node:
+        tensors: list[str] = []
+        nodes: list[str] = []
+        if node.op_type == "Concat" and _stacks_phases(node, producers, tensors, nodes):
+            trees[node.name] = Interleave(tuple(tensors), tuple(nodes))
+    inner = {name for tree in trees.values() for name in tree.nodes[:-1]}
+    return [tree for name, tree in trees.items() if name not in inner]
+
+
+def _stacks_phases(concat: Any, producers: dict[str, Any], tensors: list[str], nodes: list[str]) -> bool:
+    """Whether every input of `concat` is an `Unsqueeze` of a ReLU output or of such a stack, through
+    `_STACK_MOVES`; collects the ReLU and `Concat` outputs into `tensors` and the `Unsqueeze` and
+    `Concat` names into `nodes`, `concat` last."""
+    for name in concat.input:
+        unsqueeze = producers.get(name)
+        if unsqueeze is None or unsqueeze.op_type != "Unsqueeze":
+            return False
+        source = producers.get(unsqueeze.input[0])
+        while source is not None and source.op_type in _STACK_MOVES:
+            source = producers.get(source.input[0])
+        if source is None or not (
+            source.op_type == "Relu"
+            or (source.op_type == "Concat" and _stacks_phases(source, producers, tensors, nodes))
+        ):
+            return False
+        if source.op_type == "Relu":
+            tensors.append(source.output[0])
+        nodes.append(unsqueeze.name)
+    tensors.append(concat.output[0])
+    nodes.append(concat.name)
+    return True
+
+
+def share_interleave_ranges(ranges: Any, interleaves: Sequence[Interleave]) -> Any:
+    """`ranges` (onnxruntime's `TensorsData` of MinMax ranges) with every tensor of each interleave given the
+    union of the ranges its ReLU outputs have (`polyphase_interleaves`); `ranges` itself is unchanged."""
+    from onnxruntime.quantization.calibrate import TensorData, TensorsData
+
+    shared = dict(ranges.items())
+    for interleave in interleaves:
+        phases = [shared[name] for name in interleave.tensors if name in shared]
+        lowest = min(np.float32(phase.range_value[0]) for phase in phases)
+        highest = max(np.float32(phase.range_value[1]) for phase in phases)
+        for name in interleave.tensors:
+            shared[name] = TensorData(lowest=np.float32(lowest), highest=np.float32(highest))
+    return TensorsData(ranges.calibration_method, shared)
+
+
+def _calibrate(fp32_model: Path, reader: Any, cache: Path, interleaves: Sequence[Interleave]) -> None:
+    """MinMax ranges of the tensors of `fp32_model`'s QUANTIZED_OPS over `reader`'s frames, each interleave's
+    shared (`share_interleave_ranges`), written to `cache` (onnxruntime's calibration cache, which
+    `quantize_static` reads instead of calibrating itself).
 
     Why not `quantize_static`'s own calibration: its session runs the graph with a ReduceMin and a ReduceMax on
     every calibrated tensor in onnxruntime's default node order, which kept those tensors alive (peak RSS 18 to
@@ -193,26 +272,31 @@ def _calibrate(fp32_model: Path, reader: Any, cache: Path) -> None:
             calibrator.augmented_model_path, options, providers=[CPU_EP]
         )
         calibrator.collect_data(reader)
-        save_tensors_data(calibrator.compute_data(), cache)
+        save_tensors_data(share_interleave_ranges(calibrator.compute_data(), interleaves), cache)
 
 
 def _quantize_static(
-    fp32_model: Path, target: Path, reader: Any, nodes: list[str], *, reduce_range: bool
+    fp32_model: Path,
+    target: Path,
+    reader: Any,
+    nodes: list[str],
+    interleaves: Sequence[Interleave],
+    *,
+    reduce_range: bool,
 ) -> None:
     """onnxruntime's static quantization with the settings of the module docstring (7-bit weights where
-    `reduce_range`) on the nodes named `nodes` only (`convolution_layers` and the MOVED_OPS of the graph),
-    calibrated by `_calibrate`."""
+    `reduce_range`) on the nodes named `nodes` only (`_write_widened`), calibrated by `_calibrate`."""
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
     cache = target.with_name(f"ranges-{target.stem}.json")  # beside target: in the export's temporary folder
-    _calibrate(fp32_model, reader, cache)
+    _calibrate(fp32_model, reader, cache, interleaves)
     try:
         quantize_static(
             str(fp32_model),
             str(target),
             None,
             quant_format=QuantFormat.QDQ,
-            op_types_to_quantize=[*QUANTIZED_OPS, *MOVED_OPS],
+            op_types_to_quantize=[*QUANTIZED_OPS, *MOVED_OPS, *INTERLEAVE_OPS],
             nodes_to_quantize=nodes,
             per_channel=True,
             reduce_range=reduce_range,

@@ -2,11 +2,13 @@
 layer by layer (random weights and biases, odd and even sizes, batch 2, both kernels of the network) and through
 the whole network; its phases use every kernel tap once; an export with `deconv="polyphase"` has neither
 ConvTranspose nor DepthToSpace, records the form, and passes the export's own verification; its QDQ int8 model
-quantizes every convolution, the phases included; where `auto` picks it."""
+quantizes every convolution, the phases included, and stacks each deconvolution's phases as uint8 with one scale,
+which onnxruntime runs without reordering the NHWC int8 convolutions' outputs; where `auto` picks it."""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import onnx
 import pytest
@@ -112,13 +114,16 @@ def test_polyphase_export_has_plain_convolutions_and_verifies(polyphase_export) 
     assert max(case.rel_diff for case in cases) <= EXPORT_REL_TOL
 
 
-def test_qdq_int8_of_the_polyphase_export_quantizes_every_convolution(
-    polyphase_export, tmp_path: Path
-) -> None:  # type: ignore[no-untyped-def]
+@pytest.fixture(scope="module")
+def polyphase_int8(polyphase_export, module_dir: ModuleDir):  # type: ignore[no-untyped-def]
     from export.quantize_qdq import quantize_qdq
 
-    output = tmp_path / "int8.onnx"
-    report = quantize_qdq(polyphase_export.output, output, evaluation_images=[KITTI_LEFT])
+    output = module_dir("polyphase-int8") / "int8.onnx"
+    return output, quantize_qdq(polyphase_export.output, output, evaluation_images=[KITTI_LEFT])
+
+
+def test_qdq_int8_of_the_polyphase_export_quantizes_every_convolution(polyphase_int8) -> None:  # type: ignore[no-untyped-def]
+    output, report = polyphase_int8
     graph = onnx.load(str(output)).graph
     producer = {out: node.op_type for node in graph.node for out in node.output}
     convs = [node for node in graph.node if node.op_type == "Conv"]
@@ -126,6 +131,64 @@ def test_qdq_int8_of_the_polyphase_export_quantizes_every_convolution(
     assert len(convs) == CONVS + PHASES
     assert all(producer.get(node.input[1]) == "DequantizeLinear" for node in convs)
     assert report.mean_rel_error <= 0.01
+
+
+def _scale(graph: onnx.GraphProto, node: onnx.NodeProto) -> float:
+    """The scale of a QuantizeLinear or DequantizeLinear `node` (an initializer of `graph`)."""
+    (scale,) = [t for t in graph.initializer if t.name == node.input[1]]
+    return float(onnx.numpy_helper.to_array(scale))
+
+
+def _interleaves(fp32_model: Path) -> list[Any]:
+    """`export.quantize_qdq.polyphase_interleaves` of the graph that the QDQ route quantizes: `fp32_model` widened."""
+    from export.quantize_qdq import polyphase_interleaves
+    from export.widen_layers import widen_narrow_layers
+
+    fp32 = onnx.load(str(fp32_model))
+    widen_narrow_layers(fp32.graph)
+    return polyphase_interleaves(fp32.graph)
+
+
+def test_the_int8_interleaves_stack_uint8_with_one_scale(polyphase_export, polyphase_int8) -> None:  # type: ignore[no-untyped-def]
+    interleaves = _interleaves(polyphase_export.output)
+    # one per deconvolution: s*s phases, s row stacks and the stack of the rows
+    assert sorted(len(i.tensors) for i in interleaves) == [4 + 2 + 1] * 17 + [16 + 4 + 1]
+    graph = onnx.load(str(polyphase_int8[0])).graph
+    producers = {out: node for node in graph.node for out in node.output}
+    consumers = {name: node for node in graph.node for name in node.input}
+    stacks = {name for interleave in interleaves for name in interleave.nodes}
+    concats = [node for node in graph.node if node.name in stacks and node.op_type == "Concat"]
+    assert len(concats) == 17 * 3 + 5
+    for concat in concats:  # dequantized inputs and a quantized output, all with one scale: a uint8 copy
+        scales = {_scale(graph, producers[name]) for name in concat.input}
+        assert {producers[name].op_type for name in concat.input} == {"DequantizeLinear"}
+        assert consumers[concat.output[0]].op_type == "QuantizeLinear"
+        assert scales == {_scale(graph, consumers[concat.output[0]])}
+
+
+def test_onnxruntime_runs_the_int8_interleaves_without_layout_transposes(
+    polyphase_export, polyphase_int8, tmp_path: Path
+) -> None:  # type: ignore[no-untyped-def]
+    import onnxruntime as ort
+
+    from service.contract import CPU_EP
+
+    scopes = {name.rsplit("/", 1)[0] + "/" for i in _interleaves(polyphase_export.output) for name in i.nodes}
+    assert len(scopes) == 18
+    options = ort.SessionOptions()
+    options.optimized_model_filepath = str(tmp_path / "optimized.onnx")
+    ort.InferenceSession(str(polyphase_int8[0]), options, providers=[CPU_EP])
+    graph = onnx.load(options.optimized_model_filepath, load_external_data=False).graph
+    consumers: dict[str, list[str]] = {}
+    for node in graph.node:
+        for name in node.input:
+            consumers.setdefault(name, []).append(node.op_type)
+    ops = [node.op_type for node in graph.node]
+    assert ops.count("QLinearConcat") == 17 * 3 + 5  # every stack of the interleaves, in uint8
+    # the phases' NHWC int8 convolutions hand their output to the NHWC interleave as it is
+    phases = [n for n in graph.node if n.op_type == "QLinearConv" and n.name.startswith(tuple(scopes))]
+    assert len(phases) == PHASES
+    assert not [n.name for n in phases if "Transpose" in consumers.get(n.output[0], [])]
 
 
 def test_auto_is_polyphase_where_onnxruntime_runs_the_model() -> None:
