@@ -239,6 +239,8 @@ def share_interleave_ranges(ranges: Any, interleaves: Sequence[Interleave]) -> A
     shared = dict(ranges.items())
     for interleave in interleaves:
         phases = [shared[name] for name in interleave.tensors if name in shared]
+        if not phases:  # no calibrated ReLU: nothing to share
+            continue
         lowest = min(np.float32(phase.range_value[0]) for phase in phases)
         highest = max(np.float32(phase.range_value[1]) for phase in phases)
         for name in interleave.tensors:
