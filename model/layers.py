@@ -185,13 +185,16 @@ def correlation_1d(x: Tensor, y: Tensor, max_disp: int = 20) -> Tensor:
     (C, block + 2*max_disp), give every (column, shift) pair of the block; entry (i, i + k) of each product is
     shift k, read off as a band by the flat reshape trick (a row of length L + 1 walks a diagonal of L).
     Why: one MatMul instead of 41 slices, products and reductions is GEMM work that every runtime does well.
+    Where `block` divides W (the network's 640 columns at 1/2 of 1280) x is not padded nor the result cut: a
+    traced graph would copy the whole tensor for each.
     """
     batch, channels, height, width = x.shape
     span = 2 * max_disp + 1
     block = max(CORRELATION_BLOCK, 2 * max_disp)
     n_blocks = -(-width // block)
     padded = n_blocks * block
-    x_blocks = F.pad(x, (0, padded - width)).permute(0, 2, 3, 1)  # (B, H, padded, C)
+    x_cols = x if padded == width else F.pad(x, (0, padded - width))  # no copy where the blocks fill W
+    x_blocks = x_cols.permute(0, 2, 3, 1)  # (B, H, padded, C)
     x_blocks = x_blocks.reshape(batch, height, n_blocks, block, channels)
     # y shifted right by max_disp (padded column p holds y column p - max_disp), one extra block at the end
     y_pad = F.pad(y, (max_disp, (n_blocks + 1) * block - width - max_disp))
@@ -200,7 +203,9 @@ def correlation_1d(x: Tensor, y: Tensor, max_disp: int = 20) -> Tensor:
     scores = torch.matmul(x_blocks, window)  # (B, H, blocks, block, block + 2*max_disp)
     flat = F.pad(scores.reshape(batch, height, n_blocks, block * (block + 2 * max_disp)), (0, block))
     band = flat.reshape(batch, height, n_blocks, block, block + 2 * max_disp + 1)[..., :span]
-    corr = band.reshape(batch, height, padded, span)[:, :, :width]
+    corr = band.reshape(batch, height, padded, span)
+    if padded != width:
+        corr = corr[:, :, :width]
     return corr.permute(0, 3, 1, 2) / channels
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -12,6 +13,7 @@ import torch
 import torch.nn.functional as F
 
 from model.layers import (
+    CORRELATION_BLOCK,
     ConvReLU,
     DeconvReLU,
     correlation_1d,
@@ -307,6 +309,31 @@ def test_correlation_across_blocks_matches_naive_loop(width: int) -> None:
     y = rng.standard_normal((2, 5, 3, width)).astype(np.float32)
     out = correlation_1d(torch.from_numpy(x), torch.from_numpy(y), max_disp=20)
     np.testing.assert_allclose(out.numpy(), np_correlation(x, y, 20), rtol=1e-5, atol=1e-6)
+
+
+def _exported_graph(module: torch.nn.Module, *inputs: torch.Tensor) -> Any:
+    """`module` exported to ONNX (opset 17, TorchScript tracing, static shapes): its `onnx.GraphProto`."""
+    import onnx
+
+    buffer = io.BytesIO()
+    torch.onnx.export(module, inputs, buffer, opset_version=17, dynamo=False)
+    return onnx.load_from_string(buffer.getvalue()).graph
+
+
+def test_correlation_of_a_width_its_blocks_fill_neither_pads_x_nor_cuts_the_result() -> None:
+    class Correlation(torch.nn.Module):
+        def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+            return correlation_1d(x, y, max_disp=20)
+
+    def pads_and_last_cut(width: int) -> tuple[int, str]:
+        """The graph's Pads, and the op before its final Transpose (the result's reorder to (B, 2m+1, H, W))."""
+        graph = _exported_graph(Correlation(), torch.rand(1, 4, 3, width), torch.rand(1, 4, 3, width))
+        producers = {out: node for node in graph.node for out in node.output}
+        last = [node for node in graph.node if node.op_type == "Transpose"][-1]
+        return sum(node.op_type == "Pad" for node in graph.node), producers[last.input[0]].op_type
+
+    assert pads_and_last_cut(2 * CORRELATION_BLOCK) == (2, "Reshape")  # y's shift and the band's pad
+    assert pads_and_last_cut(2 * CORRELATION_BLOCK + 22) == (3, "Slice")  # and x's pad, the result cut to W
 
 
 def test_correlation_channel_order_is_minus_to_plus() -> None:
