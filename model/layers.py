@@ -152,11 +152,12 @@ def _sample_horizontal(img: Tensor, offset_px: Tensor) -> Tensor:
     row_start = torch.arange(batch * height, device=img.device, dtype=torch.int64).view(batch, 1, height, 1)
     flat0 = (row_start * width + x0_safe).reshape(-1)  # (B*H*W,) into the channels-last pixel rows
     pixels = img.permute(0, 2, 3, 1).reshape(batch * height * width, channels)
-    # The 0/1 mask goes into the two per-pixel weights (B*H*W, 1), not onto the (B*H*W, C) result: the same
-    # values (a product with 1 or 0 is exact) with one full-size product fewer.
-    inside = inside.reshape(-1, 1)
-    frac = frac.reshape(-1, 1)
-    out = ((1.0 - frac) * inside) * pixels[flat0] + (frac * inside) * pixels[flat0 + 1]  # (B*H*W, C)
+    # The 0/1 mask goes into the two per-pixel weights, not onto the (B*H*W, C) result: the same values (a
+    # product with 1 or 0 is exact) with one full-size product fewer. The weights are formed as (B, 1, H, W) and
+    # only then made (B*H*W, 1): onnxruntime's CPU EP takes ~80x as long for `1 - frac` on an (N, 1) tensor.
+    weight0 = ((1.0 - frac) * inside).reshape(-1, 1)
+    weight1 = (frac * inside).reshape(-1, 1)
+    out = weight0 * pixels[flat0] + weight1 * pixels[flat0 + 1]  # (B*H*W, C)
     return out.view(batch, height, width, channels).permute(0, 3, 1, 2).to(img.dtype)
 
 

@@ -390,7 +390,8 @@ def test_warp_of_nan_disparity_is_nan_not_an_index_error() -> None:
 
 def test_warp_graph_masks_its_borders_without_slice_pad_or_a_third_full_size_product() -> None:
     """The exported warp: the last row and the out-of-image columns are zeroed by the per-pixel weights, so the
-    graph has no Slice or Pad, and only the two interpolation products run on (pixels, C) tensors."""
+    graph has no Slice or Pad, only the two interpolation products run on (pixels, C) tensors, and the weights
+    are made (pixels, 1) only once formed."""
     import onnx
 
     class Warp(torch.nn.Module):
@@ -417,3 +418,11 @@ def test_warp_graph_masks_its_borders_without_slice_pad_or_a_third_full_size_pro
     assert len(gathered) == 2
     products = [n for n in graph.node if n.op_type == "Mul" and set(n.input) & gathered]
     assert len(products) == 2
+    # the weights are formed per pixel in (B, 1, H, W) and reshaped to (pixels, 1) after: 1 - frac on an
+    # (N, 1) tensor takes onnxruntime's CPU EP ~80x as long
+    producers = {out: node for node in graph.node for out in node.output}
+    assert not [
+        n.name for n in graph.node if n.op_type == "Sub" and producers[n.input[1]].op_type == "Reshape"
+    ]
+    weights = [producers[name] for n in products for name in n.input if name not in gathered]
+    assert [(w.op_type, producers[w.input[0]].op_type) for w in weights] == [("Reshape", "Mul")] * 2
