@@ -3,7 +3,7 @@
 forward(image (N, H, W, 3) uint8 RGB, any N/H/W) -> disparity (N, H, W) float32, in pixels of the input image:
 
 1. to float in [0, 1] (x / 255), NCHW;
-2. resize to the network size (net_h, net_w) with `resize_weights` (per axis: nearest, as the reference, unless the
+2. resize to the network size (net_h, net_w) with `resize_taps` (per axis: nearest, as the reference, unless the
    axis shrinks by more than `NEAREST_MAX_SHRINK`, then an antialiased bilinear (triangle) filter);
 3. the network on [image, fliplr(image)] as one batch of 2N (or on the image alone when `flip=False`);
 4. `refined[0]` blended with monodepth's ramp masks (`model.postprocess.FlipBlend`,
@@ -36,8 +36,8 @@ How the input resize differs from the reference test path. The reference nearest
   such images therefore differ from the reference's (for the better, but not bit-for-bit); the training data
   (KITTI, enlarged by nearest) is unaffected.
 
-The resize is a product with two (out, in) weight matrices built in the graph (`resize_weights`): exact for
-nearest; its cost grows with the input's size, a small share of the network's at camera sizes. Nearest
+The resize gathers taps built in the graph (`resize_taps`), one per output pixel for nearest (exact) and a
+few for the filter, along the rows and then the columns; its cost is a small share of the network's. Nearest
 with src = floor(dst * in / out) is not mirror-symmetric for non-integer ratios, so the answer for fliplr(I)
 is the mirror of the answer for I only up to that one-pixel sampling shift; the antialiased resize, identity
 and integer enlargements are symmetric.
@@ -67,33 +67,61 @@ def input_size(image: Tensor, dim: int) -> Tensor:
     return torch.scalar_tensor(size, dtype=torch.int64, device=image.device)
 
 
-def resize_weights(in_size: Tensor, out_size: int) -> Tensor:
-    """(out_size, in_size) float32 resampling matrix for one axis; `in_size` is a 0-d int64 tensor.
+def resize_taps(in_size: Tensor, out_size: int) -> tuple[Tensor, Tensor]:
+    """One axis's resampling as taps: (index (out_size, K) int64 in [0, in_size), weight (out_size, K) float32).
 
-    - in_size <= NEAREST_MAX_SHRINK * out_size: nearest, row i selects source index floor(i * in / out), computed
-      in integers (TF1 / torch `mode='nearest'`); the product with this matrix is exact.
+    Output i is sum_k weight[i, k] * input[index[i, k]]; `in_size` is a 0-d int64 tensor and K depends on it.
+
+    - in_size <= NEAREST_MAX_SHRINK * out_size: nearest, K = 1, index floor(i * in / out) computed in integers
+      (TF1 / torch `mode='nearest'`), weight 1, so the resize is exact.
     - otherwise: antialiased bilinear, the triangle filter of half-width s = in / out source pixels centred at
-      (i + 0.5) s, normalised per row (PIL's BILINEAR reduce, torch `interpolate(..., antialias=True)`).
+      c = (i + 0.5) s, normalised per row (PIL's BILINEAR reduce, torch `interpolate(..., antialias=True)`).
+      The taps start at floor(max(c - s, 0)), K = ceil(2 s) + 2 covers the support; a tap past the last source
+      pixel (or outside the support) weighs 0.
+
+    Why taps and not an (out, in) matrix: its product costs `in` multiply-adds per output value (4.7 GFLOP
+    for a KITTI frame to 384x1280), the taps K.
     """
-    src = arange(in_size)
     dst = torch.arange(out_size, device=in_size.device)
+    scale = in_size.to(torch.float32) / float(out_size)
+    antialiased = scale > NEAREST_MAX_SHRINK
     # Operands are >= 0, so trunc = floor; trunc exports as a plain Div (floor adds Less/Xor/Mod, which the
     # OpenVINO EP does not take: it would split the graph and run them on the CPU EP).
-    nearest_src = torch.div(dst * in_size, out_size, rounding_mode="trunc")
-    nearest = (src.unsqueeze(0) == nearest_src.unsqueeze(1)).to(torch.float32)
-    scale = in_size.to(torch.float32) / float(out_size)
+    nearest = torch.div(dst * in_size, out_size, rounding_mode="trunc").unsqueeze(1)  # (out, 1)
+    # 2 out (c - s), the support's lower end in integers; clamped by a where (OpenVINO: not an int64 Clip)
+    low = (2 * dst - 1) * in_size
+    start = torch.div(torch.where(low > 0, low, 0), 2 * out_size, rounding_mode="trunc")
+    support = torch.div(2 * in_size + out_size - 1, out_size, rounding_mode="trunc") + 2  # ceil(2 s) + 2
+    taps = torch.where(antialiased, support, 1)
+    source = start.unsqueeze(1) + arange(taps).unsqueeze(0)  # (out, K)
     centre = (dst.to(torch.float32) + 0.5) * scale
-    distance = torch.abs(src.to(torch.float32).unsqueeze(0) + 0.5 - centre.unsqueeze(1)) / scale
-    triangle = torch.clamp(1.0 - distance, min=0.0)
-    antialiased = triangle / torch.clamp(triangle.sum(dim=1, keepdim=True), min=1e-12)
-    return torch.where(scale > NEAREST_MAX_SHRINK, antialiased, nearest)
+    distance = torch.abs(source.to(torch.float32) + 0.5 - centre.unsqueeze(1)) / scale
+    inside = source < in_size
+    triangle = torch.where(inside, torch.clamp(1.0 - distance, min=0.0), 0.0)
+    filtered = triangle / torch.clamp(triangle.sum(dim=1, keepdim=True), min=1e-12)
+    index = torch.where(antialiased, torch.where(inside, source, in_size - 1), nearest)
+    weight = torch.where(antialiased, filtered, 1.0)
+    return index, weight
+
+
+def _resample(x: Tensor, dim: int, taps: tuple[Tensor, Tensor]) -> Tensor:
+    """(N, C, H, W) -> the same with axis `dim` (2 or 3) resampled by `resize_taps`' (index, weight)."""
+    index, weight = taps
+    out_size = index.shape[0]
+    gathered = torch.index_select(x, dim, index.reshape(-1)).unflatten(dim, (out_size, -1))  # K after dim
+    return (gathered * (weight.unsqueeze(-1) if dim == 2 else weight)).sum(dim=dim + 1)
 
 
 def resize_to_network(image: Tensor, net_size: tuple[int, int]) -> Tensor:
-    """(N, C, H, W) float -> (N, C, net_h, net_w) with `resize_weights` on each axis (rows, then columns)."""
-    rows = resize_weights(input_size(image, 2), net_size[0])  # (net_h, H)
-    cols = resize_weights(input_size(image, 3), net_size[1])  # (net_w, W)
-    return torch.matmul(torch.matmul(rows, image), cols.transpose(0, 1))
+    """(N, C, H, W) float -> (N, C, net_h, net_w) with `resize_taps` on each axis (rows, then columns)."""
+    # Both sizes read from the input: the tracer records the size of the rows' result as a constant.
+    rows = _resample(image, 2, resize_taps(input_size(image, 2), net_size[0]))
+    return _resample(rows, 3, resize_taps(input_size(image, 3), net_size[1]))
+
+
+def network_input(image: Tensor, net_size: tuple[int, int]) -> Tensor:
+    """(N, H, W, 3) uint8 RGB -> (N, 3, net_h, net_w) float32 in [0, 1]: steps 1-2 of the module docstring."""
+    return resize_to_network(image.permute(0, 3, 1, 2).to(torch.float32) / 255.0, net_size)
 
 
 class DisparityAndUncertainty(NamedTuple):
@@ -118,8 +146,7 @@ class _GraphBody(nn.Module):
         of the network input, or None without flip)."""
         height, width = input_size(image, 1), input_size(image, 2)
         net_h, net_w = self.net_size
-        x = image.permute(0, 3, 1, 2).to(torch.float32) / 255.0
-        x = resize_to_network(x, self.net_size)
+        x = network_input(image, self.net_size)
         if not self.flip:
             disp_px = self.network(x).refined[0]
             return resize_disparity_to_input(disp_px, height, width, self.net_size)[:, 0], None

@@ -20,7 +20,13 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from export.onnx_export import read_rgb
-from export.wrapper import NEAREST_MAX_SHRINK, DisparityGraph, resize_to_network, resize_weights
+from export.wrapper import (
+    NEAREST_MAX_SHRINK,
+    DisparityGraph,
+    network_input,
+    resize_taps,
+    resize_to_network,
+)
 from model.network import NetworkOutput
 from model.postprocess import FlipBlend, ramp_masks, resize_disparity_to_input
 from tests.conftest import DATA, KITTI_LEFT, ModuleDir
@@ -157,34 +163,82 @@ def test_flip_blend_equals_numpy_reference() -> None:
     assert l_mask[0] == 1.0 and l_mask[-1] == 0.0 and np.array_equal(r_mask, l_mask[::-1])
 
 
+def _dense(in_size: int, out_size: int) -> torch.Tensor:
+    """`resize_taps` as the (out_size, in_size) float64 matrix it applies."""
+    index, weight = resize_taps(torch.tensor(in_size), out_size)
+    rows = torch.arange(out_size).unsqueeze(1).expand_as(index)
+    return torch.zeros(out_size, in_size, dtype=torch.float64).index_put_(
+        (rows, index), weight.double(), True
+    )
+
+
 @pytest.mark.parametrize(
     ("in_size", "out_size"), [(375, 384), (1242, 1280), (640, 1280), (384, 384), (420, 384)]
 )
-def test_resize_weights_nearest_is_exact_reference_indexing(in_size: int, out_size: int) -> None:
+def test_resize_taps_nearest_is_exact_reference_indexing(in_size: int, out_size: int) -> None:
     """Enlarging, equal, and shrinking by <= NEAREST_MAX_SHRINK (420 -> 384): TF1 nearest, bit-exact."""
     source = (np.arange(out_size) * in_size) // out_size
-    weights = resize_weights(torch.tensor(in_size), out_size).numpy()
-    expected = np.zeros((out_size, in_size), dtype=np.float32)
-    expected[np.arange(out_size), source] = 1.0
-    np.testing.assert_array_equal(weights, expected)
-    x = torch.rand(1, 3, in_size, 9)
-    got = resize_to_network(x, (out_size, 9))
-    assert torch.equal(got, x[:, :, source])
+    index, weight = resize_taps(torch.tensor(in_size), out_size)
+    np.testing.assert_array_equal(index.numpy(), source[:, None])
+    assert torch.equal(weight, torch.ones(out_size, 1))
+    x = torch.rand(1, 3, in_size, in_size)
+    got = resize_to_network(x, (out_size, out_size))
+    assert torch.equal(got, x[:, :, source][:, :, :, source])
     if in_size <= out_size:  # torch's nearest agrees where it enlarges
-        assert torch.equal(got, F.interpolate(x, size=(out_size, 9), mode="nearest"))
+        assert torch.equal(got, F.interpolate(x, size=(out_size, out_size), mode="nearest"))
 
 
 @pytest.mark.parametrize(
-    ("in_size", "out_size"), [(1080, 384), (1920, 1280), (480, 384), (97, 64), (4000, 1280)]
+    ("in_size", "out_size"),
+    [(1080, 384), (1920, 1280), (480, 384), (97, 64), (4000, 1280), (423, 384), (1281, 64)],
 )
-def test_resize_weights_antialiased_matches_torch(in_size: int, out_size: int) -> None:
+def test_resize_taps_antialiased_matches_torch(in_size: int, out_size: int) -> None:
+    """Every source pixel in a tap's support is taken (the normalised sums would show a missing one)."""
     assert in_size > NEAREST_MAX_SHRINK * out_size
-    x = torch.rand(1, 2, in_size, 5, dtype=torch.float64)
-    ours = torch.matmul(resize_weights(torch.tensor(in_size), out_size).double(), x)
-    torch_aa = F.interpolate(x, size=(out_size, 5), mode="bilinear", antialias=True, align_corners=False)
-    np.testing.assert_allclose(ours.numpy(), torch_aa.numpy(), rtol=0, atol=2e-6)
-    row_sums = resize_weights(torch.tensor(in_size), out_size).sum(dim=1)
-    np.testing.assert_allclose(row_sums.numpy(), 1.0, atol=1e-6)
+    for shape, size in (((1, 2, in_size, 7), (out_size, 7)), ((1, 2, 7, in_size), (7, out_size))):
+        x = torch.rand(*shape, dtype=torch.float64)
+        torch_aa = F.interpolate(x, size=size, mode="bilinear", antialias=True, align_corners=False)
+        ours = resize_to_network(x.float(), size)
+        np.testing.assert_allclose(ours.double().numpy(), torch_aa.numpy(), rtol=0, atol=2e-6)
+    dense = _dense(in_size, out_size)
+    np.testing.assert_allclose(
+        torch.matmul(dense, x[0, 0].T).numpy(), torch_aa[0, 0].T.numpy(), rtol=0, atol=2e-6
+    )
+    np.testing.assert_allclose(dense.sum(dim=1).numpy(), 1.0, atol=1e-6)
+    index, _ = resize_taps(torch.tensor(in_size), out_size)
+    assert int(index.min()) >= 0 and int(index.max()) < in_size
+
+
+class _NetworkInput(nn.Module):
+    def forward(self, image: Tensor) -> Tensor:
+        return network_input(image, NET_SIZE)
+
+
+def test_exported_network_input_of_a_kitti_frame_is_the_reference_nearest_bit_for_bit(
+    module_dir: ModuleDir,
+) -> None:
+    """In onnxruntime, its graph optimisations on: with 0/1 matrices they fold the 1/255 into the products (6e-8
+    off); the taps gather."""
+    path = module_dir("network_input") / "input.onnx"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            _NetworkInput(),
+            (torch.zeros(1, 375, 1242, 3, dtype=torch.uint8),),
+            str(path),
+            input_names=["image"],
+            dynamic_axes={"image": {0: "N", 1: "H", 2: "W"}},
+            opset_version=17,
+            dynamo=False,
+        )
+    image = read_rgb(KITTI_LEFT)
+    (got,) = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(
+        None, {"image": image[None]}
+    )
+    rows, cols = ((np.arange(out) * size) // out for out, size in zip(NET_SIZE, image.shape[:2], strict=True))
+    assert np.array_equal(
+        got[0].transpose(1, 2, 0), image[rows][:, cols].astype(np.float32) / np.float32(255.0)
+    )
 
 
 @pytest.mark.parametrize(("height", "width"), [(375, 1242), (97, 333), (1080, 1920), (480, 640), (384, 1280)])
