@@ -244,7 +244,7 @@ def share_interleave_ranges(ranges: Any, interleaves: Sequence[Interleave]) -> A
         lowest = min(np.float32(phase.range_value[0]) for phase in phases)
         highest = max(np.float32(phase.range_value[1]) for phase in phases)
         for name in interleave.tensors:
-            shared[name] = TensorData(lowest=np.float32(lowest), highest=np.float32(highest))
+            shared[name] = TensorData(lowest=lowest, highest=highest)
     return TensorsData(ranges.calibration_method, shared)
 
 

@@ -311,12 +311,18 @@ def test_correlation_across_blocks_matches_naive_loop(width: int) -> None:
     np.testing.assert_allclose(out.numpy(), np_correlation(x, y, 20), rtol=1e-5, atol=1e-6)
 
 
-def _exported_graph(module: torch.nn.Module, *inputs: torch.Tensor) -> Any:
-    """`module` exported to ONNX (opset 17, TorchScript tracing, static shapes): its `onnx.GraphProto`."""
+def _exported_graph(
+    module: torch.nn.Module, *inputs: torch.Tensor, dynamic_axes: dict[str, dict[int, str]] | None = None
+) -> Any:
+    """`module` exported to ONNX (opset 17, TorchScript tracing): its `onnx.GraphProto`. Static shapes, unless
+    `dynamic_axes` names the inputs, in order, with their dynamic axes."""
     import onnx
 
     buffer = io.BytesIO()
-    torch.onnx.export(module, inputs, buffer, opset_version=17, dynamo=False)
+    names = list(dynamic_axes) if dynamic_axes else None
+    torch.onnx.export(
+        module, inputs, buffer, opset_version=17, dynamo=False, input_names=names, dynamic_axes=dynamic_axes
+    )
     return onnx.load_from_string(buffer.getvalue()).graph
 
 
@@ -392,24 +398,14 @@ def test_warp_graph_masks_its_borders_without_slice_pad_or_a_third_full_size_pro
     """The exported warp: the last row and the out-of-image columns are zeroed by the per-pixel weights, so the
     graph has no Slice or Pad, only the two interpolation products run on (pixels, C) tensors, and the weights
     are made (pixels, 1) only once formed."""
-    import onnx
 
     class Warp(torch.nn.Module):
         def forward(self, img: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
             return warp_right(img, disp)
 
-    buffer = io.BytesIO()
     axes = {2: "h", 3: "w"}
-    torch.onnx.export(
-        Warp(),
-        (torch.rand(1, 4, 6, 10), torch.rand(1, 1, 6, 10)),
-        buffer,
-        opset_version=17,
-        dynamo=False,
-        input_names=["img", "disp"],
-        dynamic_axes={"img": axes, "disp": axes},
-    )
-    graph = onnx.load_from_string(buffer.getvalue()).graph
+    inputs = (torch.rand(1, 4, 6, 10), torch.rand(1, 1, 6, 10))
+    graph = _exported_graph(Warp(), *inputs, dynamic_axes={"img": axes, "disp": axes})
     ops = [node.op_type for node in graph.node]
     assert "Slice" not in ops and "Pad" not in ops
     channels_last = {n.output[0] for n in graph.node if n.op_type == "Transpose"}

@@ -82,21 +82,29 @@ def reference_pipeline(image: np.ndarray, net_size: tuple[int, int], flip: bool)
     return resized * (width / net_size[1])
 
 
-def export_stand_in(path: Path, flip: bool) -> ort.InferenceSession:
-    graph = DisparityGraph(StandIn(), NET_SIZE, flip).eval()
+def export_session(
+    module: nn.Module, path: Path, output_names: list[str] | None = None
+) -> ort.InferenceSession:
+    """`module` traced on a KITTI-sized uint8 `image` (1, 375, 1242, 3), exported to `path` with N, H, W dynamic
+    (and the first three axes of each of `output_names`), opened on the CPU EP."""
+    axes = {name: {0: "N", 1: "H", 2: "W"} for name in ["image", *(output_names or [])]}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.onnx.export(
-            graph,
+            module,
             (torch.zeros(1, 375, 1242, 3, dtype=torch.uint8),),
             str(path),
             input_names=["image"],
-            output_names=["disparity"],
-            dynamic_axes={"image": {0: "N", 1: "H", 2: "W"}, "disparity": {0: "N", 1: "H", 2: "W"}},
+            output_names=output_names,
+            dynamic_axes=axes,
             opset_version=17,
             dynamo=False,
         )
     return ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+
+
+def export_stand_in(path: Path, flip: bool) -> ort.InferenceSession:
+    return export_session(DisparityGraph(StandIn(), NET_SIZE, flip).eval(), path, ["disparity"])
 
 
 @pytest.fixture(scope="module")
@@ -195,14 +203,15 @@ def test_resize_taps_nearest_is_exact_reference_indexing(in_size: int, out_size:
 def test_resize_taps_antialiased_matches_torch(in_size: int, out_size: int) -> None:
     """Every source pixel in a tap's support is taken (the normalised sums would show a missing one)."""
     assert in_size > NEAREST_MAX_SHRINK * out_size
-    for shape, size in (((1, 2, in_size, 7), (out_size, 7)), ((1, 2, 7, in_size), (7, out_size))):
-        x = torch.rand(*shape, dtype=torch.float64)
-        torch_aa = F.interpolate(x, size=size, mode="bilinear", antialias=True, align_corners=False)
-        ours = resize_to_network(x.float(), size)
-        np.testing.assert_allclose(ours.double().numpy(), torch_aa.numpy(), rtol=0, atol=2e-6)
+    x = torch.rand(1, 2, in_size, 7, dtype=torch.float64)
+    torch_aa = F.interpolate(x, size=(out_size, 7), mode="bilinear", antialias=True, align_corners=False)
+    # rows, and the same along the columns (the other axis keeps its size, which the filter leaves alone)
+    for image, expected in ((x, torch_aa), (x.transpose(2, 3), torch_aa.transpose(2, 3))):
+        ours = resize_to_network(image.float(), (expected.shape[2], expected.shape[3]))
+        np.testing.assert_allclose(ours.double().numpy(), expected.numpy(), rtol=0, atol=2e-6)
     dense = _dense(in_size, out_size)
     np.testing.assert_allclose(
-        torch.matmul(dense, x[0, 0].T).numpy(), torch_aa[0, 0].T.numpy(), rtol=0, atol=2e-6
+        torch.matmul(dense, x[0, 0]).numpy(), torch_aa[0, 0].numpy(), rtol=0, atol=2e-6
     )
     np.testing.assert_allclose(dense.sum(dim=1).numpy(), 1.0, atol=1e-6)
     index, _ = resize_taps(torch.tensor(in_size), out_size)
@@ -214,27 +223,12 @@ class _NetworkInput(nn.Module):
         return network_input(image, NET_SIZE)
 
 
-def test_exported_network_input_of_a_kitti_frame_is_the_reference_nearest_bit_for_bit(
-    module_dir: ModuleDir,
-) -> None:
+def test_exported_network_input_of_a_kitti_frame_is_the_reference_nearest_bit_for_bit(tmp_path: Path) -> None:
     """In onnxruntime, its graph optimisations on: with 0/1 matrices they fold the 1/255 into the products (6e-8
     off); the taps gather."""
-    path = module_dir("network_input") / "input.onnx"
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(
-            _NetworkInput(),
-            (torch.zeros(1, 375, 1242, 3, dtype=torch.uint8),),
-            str(path),
-            input_names=["image"],
-            dynamic_axes={"image": {0: "N", 1: "H", 2: "W"}},
-            opset_version=17,
-            dynamo=False,
-        )
+    session = export_session(_NetworkInput(), tmp_path / "input.onnx")
     image = read_rgb(KITTI_LEFT)
-    (got,) = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(
-        None, {"image": image[None]}
-    )
+    (got,) = session.run(None, {"image": image[None]})
     rows, cols = ((np.arange(out) * size) // out for out, size in zip(NET_SIZE, image.shape[:2], strict=True))
     assert np.array_equal(
         got[0].transpose(1, 2, 0), image[rows][:, cols].astype(np.float32) / np.float32(255.0)
