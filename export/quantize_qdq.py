@@ -3,8 +3,9 @@
 For CPUs where the OpenVINO EP does not run (the plugin offers no device on AMD CPUs, `service.engine.openvino`),
 so the NNCF route of `export.quantize` cannot be served. Route: `onnxruntime.quantization.quantize_static` in QDQ
 format on the convolutions, their sums and their ReLUs (onnxruntime fuses each convolution into a `QLinearConv`,
-each sum into a `QLinearAdd`, and drops each ReLU into the quantization of the tensor before it; the warps and the
-correlation stay fp32), per-channel symmetric int8 weights, uint8 activations, MinMax calibration on real frames
+each sum into a `QLinearAdd`, and drops each ReLU into the quantization of the tensor before it; the correlation
+stays fp32, and the warps' interpolation weights go into the dequantization of their gathered rows,
+`export.warp_qdq`), per-channel symmetric int8 weights, uint8 activations, MinMax calibration on real frames
 (each at its own size). The weights have 7 bits (`reduce_range`, recorded as overflow_fix `enable`) or 8
 (`disable`); `auto` takes 8 where this CPU has exact int8 dot products (VNNI, AMX) and 7 elsewhere
 (`resolve_qdq_overflow_fix`). Why: without VNNI onnxruntime, like oneDNN, sums the u8 x s8 pairs in a saturating
@@ -51,6 +52,7 @@ from export.quantize import (
     int8_metadata,
     measure,
 )
+from export.warp_qdq import dequantize_warps
 from export.widen_layers import widen_narrow_layers
 from service.contract import CPU_EP, INPUT_NAME, META_INT8_PRESET, META_QUANTIZATION
 from service.engine.cpu import EXACT_INT8_CLASSES, OVERFLOW_FIX_ALL, cpu_class, cpu_flags
@@ -127,6 +129,7 @@ def _write_qdq(fp32_model: Path, target: Path, calibration_images: Sequence[Path
         widened.unlink()
     model = onnx.load(str(target))
     read_shapes_before_dequantize(model.graph)
+    dequantize_warps(model.graph)
     onnx.save(model, str(target))
     return sum(1 for node in model.graph.node if node.op_type == "QuantizeLinear")
 

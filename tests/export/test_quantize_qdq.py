@@ -1,6 +1,7 @@
 """`mrm-export --quantize int8 --int8-backend onnxruntime` (export/quantize_qdq.py): one QDQ file that the
-service serves on the CPU EP, within the 1 % bar on held-out frames; its quantized sums and ReLUs and its shapes
-read before dequantizing; where `auto` picks it; its 7- or 8-bit weights; what it refuses."""
+service serves on the CPU EP, within the 1 % bar on held-out frames; its quantized sums and ReLUs, its warps'
+weights in their dequantization, and its shapes read before dequantizing; where `auto` picks it; its 7- or 8-bit
+weights; what it refuses."""
 
 from __future__ import annotations
 
@@ -118,6 +119,34 @@ def test_the_qdq_graph_quantizes_the_layers_and_moves_their_tensors_as_uint8(qdq
     assert min(int(initializers[name].dims[0]) for name in conv_weights) == MIN_CHANNELS
     shapes = [producers.get(node.input[0]) for node in graph.node if node.op_type == "Shape"]
     assert shapes and not [node for node in shapes if node is not None and node.op_type == "DequantizeLinear"]
+
+
+def test_the_three_warps_dequantize_their_gathered_rows_with_their_weights(qdq) -> None:
+    graph = onnx.load(str(qdq[0])).graph
+    producers = {output: node for node in graph.node for output in node.output}
+
+    def gathered(name: str) -> bool:
+        node = producers.get(name)
+        if node is not None and node.op_type == "QuantizeLinear":
+            node = producers.get(node.input[0])
+        return node is not None and node.op_type == "Gather"
+
+    corners = [
+        node
+        for node in graph.node
+        if node.op_type == "DequantizeLinear"
+        and [a.i for a in node.attribute if a.name == "axis"] == [0]
+        and gathered(node.input[0])
+    ]
+    assert len(corners) == 6  # two corners each (export.warp_qdq)
+    dequantized = {node.output[0] for node in graph.node if node.op_type == "DequantizeLinear"}
+    assert not [
+        node
+        for node in graph.node
+        if node.op_type == "Mul"
+        and node.name.startswith("/network/")  # the flip blend's products (outside the network) are not warps
+        and any(name in dequantized and gathered(producers[name].input[0]) for name in node.input)
+    ]
 
 
 def _node(op: str, inputs: list[str], name: str) -> onnx.NodeProto:
