@@ -189,7 +189,10 @@ def correlation_1d(x: Tensor, y: Tensor, max_disp: int = 20) -> Tensor:
     Where `block` divides W (the network's 640 columns at 1/2 of 1280) x is not padded nor the result cut: a
     traced graph would copy the whole tensor for each.
     """
-    batch, channels, height, width = x.shape
+    batch, _, height, width = x.shape
+    # A constant in a traced graph rather than a size read at run time (channel counts are static), so that a
+    # graph rewrite can fold the division into what follows it.
+    channels = int(x.shape[1])
     span = 2 * max_disp + 1
     block = max(CORRELATION_BLOCK, 2 * max_disp)
     n_blocks = -(-width // block)

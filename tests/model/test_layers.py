@@ -342,6 +342,26 @@ def test_correlation_of_a_width_its_blocks_fill_neither_pads_x_nor_cuts_the_resu
     assert pads_and_last_cut(2 * CORRELATION_BLOCK + 22) == (3, "Slice")  # and x's pad, the result cut to W
 
 
+def test_the_traced_correlation_divides_by_its_channel_count_as_a_constant() -> None:
+    from onnx import numpy_helper
+
+    class Correlation(torch.nn.Module):
+        def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+            return correlation_1d(x, y, max_disp=20)
+
+    axes = {name: {0: "N", 2: "H", 3: "W"} for name in ("x", "y")}
+    graph = _exported_graph(
+        Correlation(), torch.rand(1, 4, 3, 128), torch.rand(1, 4, 3, 128), dynamic_axes=axes
+    )
+    producers = {out: node for node in graph.node for out in node.output}
+    divide = [node for node in graph.node if node.op_type == "Div"][
+        -1
+    ]  # the mean's (the first: block counts)
+    constant = producers[divide.input[1]]
+    assert constant.op_type == "Constant"
+    assert float(numpy_helper.to_array(constant.attribute[0].t)) == 4.0
+
+
 def test_correlation_channel_order_is_minus_to_plus() -> None:
     # y = x shifted left by 3 (y(c) = x(c + 3)): x(c) . y(c + i) peaks at i = -3, channel 20 - 3 = 17
     rng = np.random.default_rng(11)

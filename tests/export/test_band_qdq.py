@@ -1,0 +1,120 @@
+"""`export.band_qdq`: in a QDQ graph of a correlation between two ReLU layers followed by a convolution, the
+quantization of the correlation moves to its scores, its band is cut out as uint8 and its division is folded into
+the scale; the graph gives the same output bit for bit; a divisor that is not a power of two is left alone."""
+
+from __future__ import annotations
+
+import io
+import warnings
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+from onnx import numpy_helper
+
+from export.band_qdq import quantize_scores
+from model.layers import correlation_1d
+
+SHAPE = (1, 3, 4, 70)  # (B, C, H, W): 70 columns, so the blocks pad x and cut the result too
+MAX_DISP = 5
+
+
+class Correlated(torch.nn.Module):
+    """Two ReLU layers of 8 channels correlated, then a convolution (the refinement's c_conv1a/b, r_conv1_1)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.a = torch.nn.Conv2d(SHAPE[1], 8, 3, padding=1)
+        self.b = torch.nn.Conv2d(SHAPE[1], 8, 3, padding=1)
+        self.after = torch.nn.Conv2d(2 * MAX_DISP + 1, 4, 3, padding=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        corr = correlation_1d(torch.relu(self.a(x)), torch.relu(self.b(x)), MAX_DISP)
+        return self.after(corr)
+
+
+def _input(seed: int) -> dict[str, np.ndarray]:
+    return {"x": np.random.default_rng(seed).standard_normal(SHAPE).astype(np.float32)}
+
+
+class _Reader:
+    def __init__(self) -> None:
+        self._feeds = iter([_input(seed) for seed in range(4)])
+
+    def get_next(self) -> dict[str, np.ndarray] | None:
+        return next(self._feeds, None)
+
+
+@pytest.fixture(scope="module")
+def qdq(tmp_path_factory: pytest.TempPathFactory) -> onnx.ModelProto:
+    """`Correlated` quantized as `export.quantize_qdq` quantizes the network (the layers; the data movements of
+    quantized tensors, which leaves the band's movements of the fp32 scores alone)."""
+    from onnxruntime.quantization import QuantFormat, QuantType, quantize_static
+
+    folder = tmp_path_factory.mktemp("band_qdq")
+    buffer = io.BytesIO()
+    torch.manual_seed(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            Correlated().eval(), (torch.from_numpy(_input(0)["x"]),), buffer, input_names=["x"], dynamo=False
+        )
+    (folder / "fp32.onnx").write_bytes(buffer.getvalue())
+    quantize_static(
+        str(folder / "fp32.onnx"),
+        str(folder / "qdq.onnx"),
+        _Reader(),
+        quant_format=QuantFormat.QDQ,
+        op_types_to_quantize=["Conv", "Relu", "Transpose", "Reshape", "Gather", "Slice"],
+        activation_type=QuantType.QUInt8,
+        weight_type=QuantType.QInt8,
+    )
+    return onnx.load(str(folder / "qdq.onnx"))
+
+
+def _moved(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int]:
+    moved = onnx.ModelProto()
+    moved.CopyFrom(model)
+    return moved, quantize_scores(moved.graph)
+
+
+def _run(model: onnx.ModelProto, seed: int) -> np.ndarray:
+    session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    return session.run(None, _input(seed))[0]
+
+
+def test_the_band_is_cut_out_of_quantized_scores(qdq: onnx.ModelProto) -> None:
+    moved, count = _moved(qdq)
+    assert count == 1
+    matmul = next(node for node in moved.graph.node if node.op_type == "MatMul")
+    readers = [node for node in moved.graph.node if matmul.output[0] in node.input]
+    assert [node.op_type for node in readers] == ["QuantizeLinear"]
+    assert not [node for node in moved.graph.node if node.op_type == "Div"]
+    # from that quantization to the convolution's dequantization, only data movements: the band, as uint8
+    consumers = {name: node for node in moved.graph.node for name in node.input}
+    band, node = [], consumers[readers[0].output[0]]
+    while node.op_type != "DequantizeLinear":
+        band.append(node.op_type)
+        node = consumers[node.output[0]]
+    assert {"Pad", "Slice", "Transpose"} <= set(band) <= {"Reshape", "Pad", "Slice", "Transpose"}
+    assert consumers[node.output[0]].op_type == "Conv"
+    onnx.checker.check_model(moved, full_check=True)
+
+
+@pytest.mark.parametrize("seed", [5, 6])
+def test_the_output_is_the_same_bit_for_bit(qdq: onnx.ModelProto, seed: int) -> None:
+    expected = _run(qdq, seed)
+    assert np.abs(expected).max() > 0
+    np.testing.assert_array_equal(_run(_moved(qdq)[0], seed), expected)
+
+
+def test_a_divisor_that_is_not_a_power_of_two_is_left_alone(qdq: onnx.ModelProto) -> None:
+    other = onnx.ModelProto()
+    other.CopyFrom(qdq)
+    producers = {out: node for node in other.graph.node for out in node.output}
+    divide = next(node for node in other.graph.node if node.op_type == "Div")
+    constant = producers[divide.input[1]]
+    constant.attribute[0].t.CopyFrom(numpy_helper.from_array(np.array(6.0, dtype=np.float32)))
+    assert _moved(other)[1] == 0
