@@ -103,7 +103,14 @@ def _requantize(graph: Any, quantize: Any, chain: _Chain, scale: np.ndarray) -> 
             move.input.append(zero_point)  # the quantized 0
         source = move.output[0]
     chain.moves[-1].output[0] = quantize.output[0]
-    nodes = [node for node in graph.node if node is not quantize and node is not chain.divide]
+    gone = {id(quantize), id(chain.divide)}
+    nodes = [node for node in graph.node if id(node) not in gone]
+    divisor = chain.divide.input[1] if chain.divide is not None else None
+    if divisor is not None and divisor not in {name for node in nodes for name in node.input}:
+        nodes = [node for node in nodes if divisor not in node.output]  # its Constant, read by nothing else
+        kept = [tensor for tensor in graph.initializer if tensor.name != divisor]
+        del graph.initializer[:]
+        graph.initializer.extend(kept)
     first = next(i for i, node in enumerate(nodes) if node is chain.moves[0])
     nodes.insert(
         first,

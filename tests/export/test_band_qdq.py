@@ -92,6 +92,11 @@ def test_the_band_is_cut_out_of_quantized_scores(qdq: onnx.ModelProto) -> None:
     readers = [node for node in moved.graph.node if matmul.output[0] in node.input]
     assert [node.op_type for node in readers] == ["QuantizeLinear"]
     assert not [node for node in moved.graph.node if node.op_type == "Div"]
+    divisor = next(node for node in qdq.graph.node if node.op_type == "Div").input[1]
+    names = {out for node in moved.graph.node for out in node.output} | {
+        t.name for t in moved.graph.initializer
+    }
+    assert divisor not in names  # its Constant is gone with it, not left for onnxruntime to warn about
     # from that quantization to the convolution's dequantization, only data movements: the band, as uint8
     consumers = {name: node for node in moved.graph.node for name in node.input}
     band, node = [], consumers[readers[0].output[0]]

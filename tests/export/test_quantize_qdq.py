@@ -211,6 +211,13 @@ def test_a_shape_reads_the_quantized_tensor_with_the_same_answers() -> None:
     assert read_shapes_before_dequantize(model.graph) == 0  # nothing left to rewire
 
 
+def test_onnxruntime_loads_it_without_a_warning(qdq, capfd) -> None:
+    capfd.readouterr()
+    ort.InferenceSession(str(qdq[0]), providers=[CPU_EP])  # onnxruntime's default log level: warnings
+    # e.g. none of the export's rewrites leaves an initializer that nothing reads
+    assert "[W:onnxruntime" not in capfd.readouterr().err
+
+
 def test_the_service_serves_it_on_the_cpu_provider_close_to_fp32_pytorch(qdq) -> None:
     output, checkpoint, _ = qdq
     graph = DisparityGraph(load_checkpoint(checkpoint), NET_SIZE, True).eval()
