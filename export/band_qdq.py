@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from export.graph_index import GraphIndex
+
 #: The data movements of the band (module docstring).
 _MOVES = ("Reshape", "Pad", "Slice", "Transpose")
 
@@ -31,17 +33,6 @@ class _Chain:
     divisor: float
 
 
-def _constant(graph: Any, producers: dict[str, Any], name: str) -> np.ndarray | None:
-    """The value of `name` if it is an initializer or a `Constant` node's tensor, else None."""
-    from onnx import numpy_helper
-
-    tensor = next((t for t in graph.initializer if t.name == name), None)
-    node = producers.get(name)
-    if tensor is None and node is not None and node.op_type == "Constant":
-        tensor = next((a.t for a in node.attribute if a.name == "value"), None)
-    return None if tensor is None else numpy_helper.to_array(tensor)
-
-
 def _power_of_two(value: np.ndarray | None) -> float | None:
     """`value` if it is a positive scalar power of two, else None."""
     if value is None or value.size != 1:
@@ -50,35 +41,35 @@ def _power_of_two(value: np.ndarray | None) -> float | None:
     return number if number > 0 and np.log2(number).is_integer() else None
 
 
-def _zero_pad(graph: Any, producers: dict[str, Any], pad: Any) -> bool:
+def _zero_pad(index: GraphIndex, pad: Any) -> bool:
     """Whether `pad` fills with the constant 0 (the default) and pads every axis (no `axes` input)."""
     modes = [a.s for a in pad.attribute if a.name == "mode"]
     if modes not in ([], [b"constant"]) or len(pad.input) > 3:
         return False
     if len(pad.input) < 3 or not pad.input[2]:
         return True
-    value = _constant(graph, producers, pad.input[2])
+    value = index.constant(pad.input[2])
     return value is not None and not value.any()
 
 
-def _chain(graph: Any, producers: dict[str, Any], readers: dict[str, int], quantize: Any) -> _Chain | None:
+def _chain(index: GraphIndex, quantize: Any) -> _Chain | None:
     """The chain from a `MatMul` to `quantize` (module docstring), or None."""
     moves: list[Any] = []
     divide, divisor = None, 1.0
     name = quantize.input[0]
-    node = producers.get(name)
-    while node is not None and readers.get(name) == 1:
+    node = index.producers.get(name)
+    while node is not None and len(index.consumers.get(name, [])) == 1 and name not in index.outputs:
         if node.op_type == "Div" and divide is None:
-            step = _power_of_two(_constant(graph, producers, node.input[1]))
+            step = _power_of_two(index.constant(node.input[1]))
             if step is None:
                 return None
             divide, divisor = node, step
-        elif node.op_type in _MOVES and (node.op_type != "Pad" or _zero_pad(graph, producers, node)):
+        elif node.op_type in _MOVES and (node.op_type != "Pad" or _zero_pad(index, node)):
             moves.insert(0, node)
         else:
             break
         name = node.input[0]
-        node = producers.get(name)
+        node = index.producers.get(name)
     if node is None or node.op_type != "MatMul" or not moves:
         return None
     return _Chain(scores=name, moves=tuple(moves), divide=divide, divisor=divisor)
@@ -124,15 +115,12 @@ def quantize_scores(graph: Any) -> int:
     """Move each `QuantizeLinear` of `graph` (an `onnx.GraphProto` of a QDQ model, changed in place) that reads a
     `MatMul`'s output through data movements and a power-of-two division to that output (module docstring); the
     number moved. Only quantizations with a scalar scale and zero point are moved."""
-    producers = {output: node for node in graph.node for output in node.output}
-    readers: dict[str, int] = {}
-    for name in [name for node in graph.node for name in node.input] + [out.name for out in graph.output]:
-        readers[name] = readers.get(name, 0) + 1
     moved = 0
+    index = GraphIndex(graph)
     for quantize in [node for node in graph.node if node.op_type == "QuantizeLinear"]:
-        scale = _constant(graph, producers, quantize.input[1])
-        zero = _constant(graph, producers, quantize.input[2]) if len(quantize.input) > 2 else None
-        chain = _chain(graph, producers, readers, quantize)
+        scale = index.constant(quantize.input[1])
+        zero = index.constant(quantize.input[2]) if len(quantize.input) > 2 else None
+        chain = _chain(index, quantize)
         if chain is None or scale is None or scale.size != 1 or zero is None or zero.size != 1:
             continue
         renamed = {node.output[0] for node in chain.moves} | {chain.divide.output[0] if chain.divide else ""}
@@ -141,4 +129,5 @@ def quantize_scores(graph: Any) -> int:
         del graph.value_info[:]
         graph.value_info.extend(kept)
         moved += 1
+        index = GraphIndex(graph)  # afresh: the rewrite changed the graph
     return moved

@@ -15,80 +15,23 @@ negative and none on the batch or channel axes of a 4-D tensor, and its output r
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from export.graph_index import GraphIndex
+
 #: Pads of a 4-D Pad: (begin N, C, H, W, end N, C, H, W); a Conv's: (begin H, W, end H, W).
 _PAD_LENGTH = 8
-#: The exporter's opset for the constant subgraphs (every export is opset 17..20; these ops are the same there).
-_ONNX_OPSET = 17
 #: Operators a folded Pad's pads are computed with, removed once nothing reads them.
 _PURE = ("Constant", "ConstantOfShape", "Concat", "Slice", "Reshape", "Transpose", "Cast")
-
-
-@dataclass
-class _Index:
-    """Look-ups over an `onnx.GraphProto`'s nodes, by tensor name."""
-
-    graph: Any
-    initializers: dict[str, Any] = field(init=False)
-    producers: dict[str, Any] = field(init=False)
-    consumers: dict[str, list[Any]] = field(init=False)
-    outputs: set[str] = field(init=False)
-
-    def __post_init__(self) -> None:
-        self.initializers = {tensor.name: tensor for tensor in self.graph.initializer}
-        self.producers = {output: node for node in self.graph.node for output in node.output}
-        self.consumers = {}
-        for node in self.graph.node:
-            for name in node.input:
-                self.consumers.setdefault(name, []).append(node)
-        self.outputs = {value.name for value in self.graph.output}
-
-    def constant(self, name: str) -> np.ndarray | None:
-        """The value of tensor `name` if the file fixes it (an initializer, or computed from constants only: the
-        exporter builds `F.pad`'s pads from a dozen Constant / ConstantOfShape / Concat / Slice / Reshape
-        nodes), else None. Evaluated by onnx's reference evaluator on those nodes alone."""
-        from onnx import helper, numpy_helper
-        from onnx.reference import ReferenceEvaluator
-
-        if name in self.initializers:
-            return numpy_helper.to_array(self.initializers[name])
-        ancestors: set[int] = set()
-        todo = [name]
-        while todo:
-            tensor = todo.pop()
-            if not tensor or tensor in self.initializers:
-                continue
-            node = self.producers.get(tensor)
-            if node is None:  # a graph input: not a constant
-                return None
-            if id(node) not in ancestors:
-                ancestors.add(id(node))
-                todo.extend(node.input)
-        nodes = [
-            node for node in self.graph.node if id(node) in ancestors
-        ]  # in the graph's (topological) order
-        used = {value for node in nodes for value in node.input if value in self.initializers}
-        graph = helper.make_graph(
-            nodes,
-            "constant",
-            [],
-            [helper.make_empty_tensor_value_info(name)],
-            [self.initializers[v] for v in used],
-        )
-        model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", _ONNX_OPSET)])
-        values: Any = ReferenceEvaluator(model).run(None, {})  # a list of arrays (its stub says otherwise)
-        return np.asarray(values[0])
 
 
 def _attribute(node: Any, name: str) -> Any | None:
     return next((a for a in node.attribute if a.name == name), None)
 
 
-def _zero_constant_pad(pad: Any, index: _Index) -> list[int] | None:
+def _zero_constant_pad(pad: Any, index: GraphIndex) -> list[int] | None:
     """The spatial pads (top, left, bottom, right) of a zero, 4-D, non-negative `Pad` on H and W only, else None."""
     mode = _attribute(pad, "mode")
     if mode is not None and mode.s not in (b"", b"constant"):
@@ -106,7 +49,7 @@ def _zero_constant_pad(pad: Any, index: _Index) -> list[int] | None:
     return [top, left, bottom, right] if n0 == c0 == n1 == c1 == 0 else None
 
 
-def _foldable_conv(pad: Any, index: _Index) -> Any | None:
+def _foldable_conv(pad: Any, index: GraphIndex) -> Any | None:
     """The one Conv reading `pad`'s output, as its data input only, with explicit pads; else None."""
     readers = index.consumers.get(pad.output[0], [])
     if pad.output[0] in index.outputs or len(readers) != 1:
@@ -132,7 +75,7 @@ def _add_pads(conv: Any, spatial: list[int]) -> None:
 def fold_pads_into_convs(graph: Any) -> int:
     """Fold every foldable `Pad` of `graph` (an `onnx.GraphProto`, in place; module docstring) into its `Conv`
     and drop the nodes that only computed its pads; the number folded."""
-    index = _Index(graph)
+    index = GraphIndex(graph)
     folded = 0
     for pad in [node for node in graph.node if node.op_type == "Pad"]:
         spatial = _zero_constant_pad(pad, index)

@@ -21,10 +21,12 @@ tensor in the pixels' order, as `_sample_horizontal` forms it.
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+from export.graph_index import GraphIndex
 
 #: What may stand between the sum of two corners and the `Gather` of its rows: the view changes of
 #: `_sample_horizontal` (to and from channels-last pixel rows, and its cast back to the input's dtype).
@@ -41,59 +43,29 @@ class _Grid:
 
 @dataclass
 class _Graph:
-    """`graph`'s producers, consumers and initializers, the grids found so far, and the nodes to emit."""
+    """`graph`'s look-ups, the grids found so far, the nodes to emit, the tables quantized, the retyped tensors."""
 
     graph: Any
-    producers: dict[str, Any]
-    consumers: dict[str, list[Any]]
-    initializers: dict[str, Any]
-    grids: dict[str, _Grid]
-    nodes: list[Any]
-    quantized_tables: dict[str, str]
-    retyped: set[str]
-
-
-def _index(graph: Any) -> _Graph:
-    consumers: dict[str, list[Any]] = {}
-    for node in graph.node:
-        for name in node.input:
-            consumers.setdefault(name, []).append(node)
-    return _Graph(
-        graph=graph,
-        producers={output: node for node in graph.node for output in node.output},
-        consumers=consumers,
-        initializers={tensor.name: tensor for tensor in graph.initializer},
-        grids={},
-        nodes=[],
-        quantized_tables={},
-        retyped=set(),
-    )
-
-
-def _constant(g: _Graph, name: str) -> np.ndarray | None:
-    """The value of `name` if it is an initializer or a `Constant` node's tensor, else None."""
-    from onnx import numpy_helper
-
-    tensor = g.initializers.get(name)
-    node = g.producers.get(name)
-    if tensor is None and node is not None and node.op_type == "Constant":
-        tensor = next((a.t for a in node.attribute if a.name == "value"), None)
-    return None if tensor is None else numpy_helper.to_array(tensor)
+    index: GraphIndex
+    grids: dict[str, _Grid] = field(default_factory=dict)
+    nodes: list[Any] = field(default_factory=list)
+    quantized_tables: dict[str, str] = field(default_factory=dict)
+    retyped: set[str] = field(default_factory=set)
 
 
 def _pixel_weight(g: _Graph, name: str) -> str | None:
     """The tensor that `name` reshapes to (-1, 1) (a corner's weight, module docstring), or None."""
-    node = g.producers.get(name)
+    node = g.index.producers.get(name)
     if node is None or node.op_type != "Reshape":
         return None
-    shape = _constant(g, node.input[1])
+    shape = g.index.constant(node.input[1])
     return str(node.input[0]) if shape is not None and shape.tolist() == [-1, 1] else None
 
 
 def _zero_grid(g: _Graph, dequantize: Any) -> _Grid | None:
     """The grid of a `DequantizeLinear` with a scalar scale and a zero point of 0, or None."""
-    scale = _constant(g, dequantize.input[1])
-    zero = _constant(g, dequantize.input[2]) if len(dequantize.input) > 2 else None
+    scale = g.index.constant(dequantize.input[1])
+    zero = g.index.constant(dequantize.input[2]) if len(dequantize.input) > 2 else None
     if scale is None or scale.size != 1 or zero is None or zero.size != 1 or int(zero.reshape(())) != 0:
         return None
     return _Grid(scale=str(dequantize.input[1]), zero_point=str(dequantize.input[2]))
@@ -108,10 +80,10 @@ def _is_view(node: Any) -> bool:
 
 def _table_grid(g: _Graph, name: str) -> _Grid | None:
     """The grid of the sum of corners that `name` views (through `_VIEW_OPS`), or None."""
-    node = g.producers.get(name)
+    node = g.index.producers.get(name)
     while name not in g.grids and node is not None and _is_view(node):
         name = node.input[0]
-        node = g.producers.get(name)
+        node = g.index.producers.get(name)
     return g.grids.get(name)
 
 
@@ -126,21 +98,21 @@ def _is_row_gather(node: Any) -> bool:
 
 def _dequantized_rows(g: _Graph, name: str) -> tuple[str, _Grid] | None:
     """If `name` is the `DequantizeLinear` (zero point 0) of quantized gathered rows: those rows and their grid."""
-    node = g.producers.get(name)
+    node = g.index.producers.get(name)
     if node is None or node.op_type != "DequantizeLinear":
         return None
-    quantize = g.producers.get(node.input[0])
+    quantize = g.index.producers.get(node.input[0])
     grid = _zero_grid(g, node)
     if grid is None or quantize is None or quantize.op_type != "QuantizeLinear":
         return None
-    return (str(node.input[0]), grid) if _is_row_gather(g.producers.get(quantize.input[0])) else None
+    return (str(node.input[0]), grid) if _is_row_gather(g.index.producers.get(quantize.input[0])) else None
 
 
 def _rows_of_a_sum(g: _Graph, name: str) -> tuple[str, _Grid] | None:
     """If `name` is the only-read `Gather` of rows of a sum of corners: `name`, its table then quantized on the
     sum's grid (module docstring), and that grid."""
-    gather = g.producers.get(name)
-    if gather is None or not _is_row_gather(gather) or len(g.consumers[name]) != 1:
+    gather = g.index.producers.get(name)
+    if gather is None or not _is_row_gather(gather) or len(g.index.consumers[name]) != 1:
         return None
     grid = _table_grid(g, gather.input[0])
     if grid is None:
@@ -169,10 +141,10 @@ def _flat_weight_shape(g: _Graph) -> str:
     from onnx import numpy_helper
 
     name = "warp_weight_flat_shape"
-    if name not in g.initializers:
+    if name not in g.index.initializers:
         tensor = numpy_helper.from_array(np.array([-1], dtype=np.int64), name)
         g.graph.initializer.append(tensor)
-        g.initializers[name] = tensor
+        g.index.initializers[name] = tensor
     return name
 
 
@@ -226,7 +198,7 @@ def _unread(g: _Graph) -> Iterator[Any]:
 def dequantize_warps(graph: Any) -> int:
     """Fold the warp corners of `graph` (an `onnx.GraphProto` of a QDQ model, changed in place) into per-axis
     dequantizations (module docstring); the number of corners folded. Nodes stay in topological order."""
-    g = _index(graph)
+    g = _Graph(graph, GraphIndex(graph))
     folded = 0
     for node in graph.node:
         if node.op_type == "Mul" and _fold_corner(g, node):

@@ -1,0 +1,71 @@
+"""Look-ups over an exported ONNX graph, shared by the graph rewrites of `export`: `GraphIndex`.
+
+Its tensors' producers and readers by name, and the value of any tensor the file fixes (`GraphIndex.constant`),
+which the rewrites need to know that a pad, a slice's bounds or a divisor is what they assume.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+#: The exporter's opset for the constant subgraphs (every export is opset 17..20; these ops are the same there).
+_ONNX_OPSET = 17
+
+
+@dataclass
+class GraphIndex:
+    """Look-ups over an `onnx.GraphProto`'s nodes, by tensor name."""
+
+    graph: Any
+    initializers: dict[str, Any] = field(init=False)
+    producers: dict[str, Any] = field(init=False)
+    consumers: dict[str, list[Any]] = field(init=False)
+    outputs: set[str] = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.initializers = {tensor.name: tensor for tensor in self.graph.initializer}
+        self.producers = {output: node for node in self.graph.node for output in node.output}
+        self.consumers = {}
+        for node in self.graph.node:
+            for name in node.input:
+                self.consumers.setdefault(name, []).append(node)
+        self.outputs = {value.name for value in self.graph.output}
+
+    def constant(self, name: str) -> np.ndarray | None:
+        """The value of tensor `name` if the file fixes it (an initializer, or computed from constants only: the
+        exporter builds `F.pad`'s pads from a dozen Constant / ConstantOfShape / Concat / Slice / Reshape
+        nodes), else None. Evaluated by onnx's reference evaluator on those nodes alone."""
+        from onnx import helper, numpy_helper
+        from onnx.reference import ReferenceEvaluator
+
+        if name in self.initializers:
+            return numpy_helper.to_array(self.initializers[name])
+        ancestors: set[int] = set()
+        todo = [name]
+        while todo:
+            tensor = todo.pop()
+            if not tensor or tensor in self.initializers:
+                continue
+            node = self.producers.get(tensor)
+            if node is None:  # a graph input: not a constant
+                return None
+            if id(node) not in ancestors:
+                ancestors.add(id(node))
+                todo.extend(node.input)
+        nodes = [
+            node for node in self.graph.node if id(node) in ancestors
+        ]  # in the graph's (topological) order
+        used = {value for node in nodes for value in node.input if value in self.initializers}
+        graph = helper.make_graph(
+            nodes,
+            "constant",
+            [],
+            [helper.make_empty_tensor_value_info(name)],
+            [self.initializers[v] for v in used],
+        )
+        model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", _ONNX_OPSET)])
+        values: Any = ReferenceEvaluator(model).run(None, {})  # a list of arrays (its stub says otherwise)
+        return np.asarray(values[0])
