@@ -10,6 +10,13 @@ the same sums, the added ones are ReLU(0) = 0 and sliced off. Why: onnxruntime's
 a convolution with 2 output channels slower than one with 16 (docs/benchmarks.md), while its fp32 kernels do
 not care; so only the QDQ int8 route widens, and only the copy it quantizes (`export.quantize_qdq`).
 
+Where such a layer has fewer than `MIN_INPUT_CHANNELS` channels and every reader of it is a convolution (`group`
+1, its weight an initializer, the layer its data input) or a `Slice` of channels among the layer's own, the
+`Slice` keeps `MIN_INPUT_CHANNELS` channels instead (the added ones are the zeros above), and each reading
+convolution gets zero weights for them: the same sums again. Why: onnxruntime's int8 convolution takes a slow
+path for 1 or 2 input channels (a 3x3 convolution to 32 channels at 384x1280: 10.9 ms with 2, 5.5 ms with 4;
+docs/benchmarks.md).
+
 A layer is widened only when every one of its convolutions has its weight (and bias, if any) as an initializer,
 `group` 1, and the same output channel count; its initializers are copied, never changed in place (another node
 may share them).
@@ -21,8 +28,13 @@ from typing import Any
 
 import numpy as np
 
+from export.graph_index import GraphIndex
+
 #: Output channels a narrow layer is widened to.
 MIN_CHANNELS = 16
+#: Channels a widened layer keeps for readers that are all convolutions (module docstring): the fastest of 1, 2,
+#: 4, 8 and 16 input channels for onnxruntime's int8 convolution.
+MIN_INPUT_CHANNELS = 4
 
 
 def _layer_convs(node: Any, producers: dict[str, Any]) -> list[Any] | None:
@@ -85,6 +97,66 @@ def _narrowing(relu: Any, channels: int, graph: Any) -> Any:
     return helper.make_node("Slice", [relu.output[0], *bounds], [name], name=f"{relu.name}/narrow")
 
 
+def _reads_spatial_size(node: Any, index: GraphIndex) -> bool:
+    """Whether `node` is a `Shape` whose every reader is a `Gather` of its H or W (a polyphase layer's size)."""
+    readers = index.consumers.get(node.output[0], [])
+    if node.op_type != "Shape" or node.attribute or not readers:
+        return False
+    picks = [index.constant(r.input[1]) if r.op_type == "Gather" else None for r in readers]
+    return all(
+        pick is not None and pick.size == 1 and int(pick.reshape(())) in (2, 3, -1, -2) for pick in picks
+    )
+
+
+def _reads_channels_only(node: Any, name: str, channels: int, index: GraphIndex) -> bool:
+    """Whether `node` reads tensor `name` of `channels` channels as a convolution that can take zero channels
+    more (its data input, `group` 1, its weight an initializer), as a `Slice` of channels within the first
+    `channels` (axis 1, step 1), or as a `Shape` read for H and W only."""
+    if node.op_type == "Conv":
+        groups = [a.i for a in node.attribute if a.name == "group"]
+        return (
+            node.input[0] == name
+            and name not in node.input[1:]
+            and groups in ([], [1])
+            and (node.input[1] in index.initializers)
+        )
+    if node.op_type == "Shape":
+        return _reads_spatial_size(node, index)
+    if node.op_type != "Slice" or node.input[0] != name or len(node.input) < 4:
+        return False
+    bounds = [index.constant(bound) for bound in node.input[1:]]
+    if any(bound is None or bound.size != 1 for bound in bounds):
+        return False
+    start, end, axis, *step = (int(bound.reshape(())) for bound in bounds if bound is not None)
+    return axis == 1 and 0 <= start < end <= channels and step in ([], [1])
+
+
+def _keep_for_convolutions(slice_node: Any, channels: int, index: GraphIndex) -> int:
+    """Make `slice_node` (a `_narrowing` of `channels` channels) keep MIN_INPUT_CHANNELS channels and give each
+    convolution reading it zero weights for the added ones, if every reader qualifies (module docstring); the
+    number of convolutions widened so."""
+    from onnx import numpy_helper
+
+    name = slice_node.output[0]
+    readers = index.consumers.get(name, [])
+    if channels >= MIN_INPUT_CHANNELS or name in index.outputs or not readers:
+        return 0
+    if not all(_reads_channels_only(node, name, channels, index) for node in readers):
+        return 0
+    ends = numpy_helper.from_array(np.array([MIN_INPUT_CHANNELS], np.int64), f"{name}/narrow_ends_wide")
+    index.graph.initializer.append(ends)
+    slice_node.input[2] = ends.name
+    convs = [node for node in readers if node.op_type == "Conv"]
+    for conv in convs:
+        weight = numpy_helper.to_array(index.initializers[conv.input[1]])
+        padding = ((0, 0), (0, MIN_INPUT_CHANNELS - weight.shape[1]), (0, 0), (0, 0))
+        wide = numpy_helper.from_array(np.pad(weight, padding), f"{conv.name}/wide_inputs")
+        index.graph.initializer.append(wide)
+        index.initializers[wide.name] = wide
+        conv.input[1] = wide.name
+    return len(convs)
+
+
 def _drop_unused_initializers(graph: Any) -> None:
     used = {name for node in graph.node for name in node.input} | {value.name for value in graph.output}
     kept = [tensor for tensor in graph.initializer if tensor.name in used]
@@ -93,20 +165,27 @@ def _drop_unused_initializers(graph: Any) -> None:
 
 
 def widen_narrow_layers(graph: Any) -> int:
-    """Widen every narrow layer of `graph` (an `onnx.GraphProto`, changed in place; module docstring); the
-    number widened."""
-    initializers = {tensor.name: tensor for tensor in graph.initializer}
-    producers = {output: node for node in graph.node for output in node.output}
+    """Widen every narrow layer of `graph` (an `onnx.GraphProto`, changed in place; module docstring), and keep
+    `MIN_INPUT_CHANNELS` of it where only convolutions read it; the number of layers widened."""
+    index = GraphIndex(graph)
     nodes: list[Any] = []
+    narrowings: list[tuple[str, int]] = []  # the narrowed tensors (nodes are copied into the graph below)
     for node in graph.node:
         nodes.append(node)
-        convs = _layer_convs(producers.get(node.input[0]), producers) if node.op_type == "Relu" else None
-        channels = _narrow_channels(convs, initializers) if convs else None
+        convs = (
+            _layer_convs(index.producers.get(node.input[0]), index.producers)
+            if node.op_type == "Relu"
+            else None
+        )
+        channels = _narrow_channels(convs, index.initializers) if convs else None
         if convs and channels is not None and channels < MIN_CHANNELS:
-            _widen(convs, graph, initializers)
+            _widen(convs, graph, index.initializers)
             nodes.append(_narrowing(node, channels, graph))
-    widened = len(nodes) - len(graph.node)
+            narrowings.append((nodes[-1].output[0], channels))
     del graph.node[:]
     graph.node.extend(nodes)
+    index = GraphIndex(graph)
+    for name, channels in narrowings:
+        _keep_for_convolutions(index.producers[name], channels, index)
     _drop_unused_initializers(graph)
-    return widened
+    return len(narrowings)

@@ -1,6 +1,8 @@
 """`export.widen_layers`: a convolution layer with fewer than 16 output channels computes 16 (zero filters) and
 slices the first back off after its ReLU, with the same outputs on onnxruntime; wide layers, grouped convolutions
-and convolutions whose weights the file does not fix are left alone."""
+and convolutions whose weights the file does not fix are left alone; a narrow layer read only by convolutions
+(and channel slices and size reads) keeps 4 channels for them, with zero weights on the added ones, and the same
+outputs; one with another reader keeps its own."""
 
 from __future__ import annotations
 
@@ -9,7 +11,7 @@ import onnx
 import onnxruntime as ort
 from onnx import TensorProto, helper, numpy_helper
 
-from export.widen_layers import MIN_CHANNELS, widen_narrow_layers
+from export.widen_layers import MIN_CHANNELS, MIN_INPUT_CHANNELS, widen_narrow_layers
 from service.contract import CPU_EP
 
 RNG = np.random.default_rng(0)
@@ -101,3 +103,63 @@ def test_wide_grouped_and_unknown_layers_are_left_alone() -> None:
     computed = _model(2)  # a weight the file computes: not an initializer
     computed.graph.node[1].input[1] = "x"
     assert widen_narrow_layers(computed.graph) == 0
+
+
+def _read_by_convolutions(extra_reader: bool) -> onnx.ModelProto:
+    """x (1, 4, 8, 8) -> layer = Relu(conv(x)), 2 channels, read by a convolution (-> out), a Slice of its second
+    channel (-> picked) and a Shape for its height (-> height); with `extra_reader`, by an Add too (-> doubled)."""
+    a, a_tensors = _conv("a", "x", 4, 2, bias=True)
+    head, head_tensors = _conv("head", "layer", 2, MIN_CHANNELS, bias=True)
+    bounds = [numpy_helper.from_array(np.array([v], np.int64), f"pick_{i}") for i, v in enumerate((1, 2, 1))]
+    two = numpy_helper.from_array(np.array(2, np.int64), "two")
+    nodes = [
+        a,
+        helper.make_node("Relu", ["a"], ["layer"], name="relu"),
+        head,
+        helper.make_node("Relu", ["head"], ["out"], name="head_relu"),
+        helper.make_node("Slice", ["layer", *(b.name for b in bounds)], ["picked"], name="pick"),
+        helper.make_node("Shape", ["layer"], ["shape"], name="shape"),
+        helper.make_node("Gather", ["shape", "two"], ["height"], name="height"),
+    ]
+    outputs = [
+        helper.make_tensor_value_info("out", TensorProto.FLOAT, [1, MIN_CHANNELS, 8, 8]),
+        helper.make_tensor_value_info("picked", TensorProto.FLOAT, [1, 1, 8, 8]),
+        helper.make_tensor_value_info("height", TensorProto.INT64, []),
+    ]
+    if extra_reader:
+        nodes.append(helper.make_node("Add", ["layer", "layer"], ["doubled"], name="double"))
+        outputs.append(helper.make_tensor_value_info("doubled", TensorProto.FLOAT, [1, 2, 8, 8]))
+    graph = helper.make_graph(
+        nodes,
+        "read_by_convolutions",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 4, 8, 8])],
+        outputs,
+        [*a_tensors, *head_tensors, *bounds, two],
+    )
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+
+
+def _kept(model: onnx.ModelProto) -> tuple[int, int]:
+    """The channels the layer's narrowing Slice keeps, and the input channels of the head's weight."""
+    initializers = {t.name: numpy_helper.to_array(t) for t in model.graph.initializer}
+    narrowing = next(node for node in model.graph.node if node.name == "relu/narrow")
+    head = next(node for node in model.graph.node if node.name == "head")
+    return int(initializers[narrowing.input[2]][0]), int(initializers[head.input[1]].shape[1])
+
+
+def test_a_layer_read_only_by_convolutions_keeps_four_channels_with_the_same_outputs() -> None:
+    model = _read_by_convolutions(extra_reader=False)
+    before = ort.InferenceSession(model.SerializeToString(), providers=[CPU_EP]).run(None, {"x": FEEDS["x"]})
+    assert widen_narrow_layers(model.graph) == 1
+    assert _kept(model) == (MIN_INPUT_CHANNELS, MIN_INPUT_CHANNELS)
+    onnx.checker.check_model(model)
+    after = ort.InferenceSession(model.SerializeToString(), providers=[CPU_EP]).run(None, {"x": FEEDS["x"]})
+    assert after[1].shape == (1, 1, 8, 8) and int(after[2]) == 8
+    for expected, got in zip(before, after, strict=True):
+        np.testing.assert_array_equal(got, expected)  # zero weights on zero channels: the same sums
+
+
+def test_a_layer_with_another_reader_keeps_its_own_channels() -> None:
+    model = _read_by_convolutions(extra_reader=True)
+    assert widen_narrow_layers(model.graph) == 1
+    assert _kept(model) == (2, 2)
