@@ -109,7 +109,7 @@ class PolyphaseDeconvReLU(nn.Module):
         phases = [
             F.relu(_PaddedConv.apply(x, self.weight[n], self.bias, pads)) for n, pads in enumerate(self.pads)
         ]  # s*s x (B, C_out, H, W), phase ry * s + rx
-        c = self.bias.shape[0]
+        c = phases[0].shape[1]  # read at run time, so the interleave takes a phase widened by a graph rewrite
         nhwc = [phase.permute(0, 2, 3, 1) for phase in phases]  # s*s x (B, H, W, C_out)
         rows = [torch.stack(nhwc[ry * s : (ry + 1) * s], dim=3).reshape(-1, h, w * s, c) for ry in range(s)]
         y = torch.stack(rows, dim=2)  # (B, H, s, W*s, C_out): output row s*q + ry, column s*p + rx

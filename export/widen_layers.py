@@ -10,12 +10,15 @@ the same sums, the added ones are ReLU(0) = 0 and sliced off. Why: onnxruntime's
 a convolution with 2 output channels slower than one with 16 (docs/benchmarks.md), while its fp32 kernels do
 not care; so only the QDQ int8 route widens, and only the copy it quantizes (`export.quantize_qdq`).
 
-Where such a layer has fewer than `MIN_INPUT_CHANNELS` channels and every reader of it is a convolution (`group`
-1, its weight an initializer, the layer its data input) or a `Slice` of channels among the layer's own, the
-`Slice` keeps `MIN_INPUT_CHANNELS` channels instead (the added ones are the zeros above), and each reading
-convolution gets zero weights for them: the same sums again. Why: onnxruntime's int8 convolution takes a slow
-path for 1 or 2 input channels (a 3x3 convolution to 32 channels at 384x1280: 10.9 ms with 2, 5.5 ms with 4;
-docs/benchmarks.md).
+Where such a layer has fewer than `MIN_INPUT_CHANNELS` channels and only convolutions read it (`group` 1, the
+weight an initializer, the layer the data input), besides `Slice`s of its own channels and `Shape`s read for H
+and W, the convolutions read `MIN_INPUT_CHANNELS` of its widened channels instead (the added ones are the zeros
+above) with zero weights for them: the same sums again. Its `Slice` keeps them, or, where channel `Slice`s read
+it too, a copy of that `Slice` does, for the convolutions only (onnxruntime fuses slices that split a tensor into
+one `Split`). The phases of a polyphase interleave (`export.polyphase`, which reads its channel count at run
+time) are kept so together, where only such convolutions read the interleaved result. Why: onnxruntime's int8
+convolution takes a slow path for 1 or 2 input channels (a 3x3 convolution to 32 channels at 384x1280: 10.9 ms
+with 2, 5.5 ms with 4; docs/benchmarks.md).
 
 A layer is widened only when every one of its convolutions has its weight (and bias, if any) as an initializer,
 `group` 1, and the same output channel count; its initializers are copied, never changed in place (another node
@@ -35,6 +38,8 @@ MIN_CHANNELS = 16
 #: Channels a widened layer keeps for readers that are all convolutions (module docstring): the fastest of 1, 2,
 #: 4, 8 and 16 input channels for onnxruntime's int8 convolution.
 MIN_INPUT_CHANNELS = 4
+#: The layout operators of a polyphase interleave, from its phases to its result (`export.polyphase`).
+_INTERLEAVE_OPS = ("Transpose", "Unsqueeze", "Concat", "Reshape")
 
 
 def _layer_convs(node: Any, producers: dict[str, Any]) -> list[Any] | None:
@@ -131,22 +136,67 @@ def _reads_channels_only(node: Any, name: str, channels: int, index: GraphIndex)
     return axis == 1 and 0 <= start < end <= channels and step in ([], [1])
 
 
-def _keep_for_convolutions(slice_node: Any, channels: int, index: GraphIndex) -> int:
-    """Make `slice_node` (a `_narrowing` of `channels` channels) keep MIN_INPUT_CHANNELS channels and give each
-    convolution reading it zero weights for the added ones, if every reader qualifies (module docstring); the
-    number of convolutions widened so."""
+def _read_only_by_convolutions(name: str, channels: int, index: GraphIndex) -> bool:
+    """Whether tensor `name` of `channels` channels is read, and only as `_reads_channels_only` allows."""
+    readers = index.consumers.get(name, [])
+    return (
+        channels < MIN_INPUT_CHANNELS
+        and name not in index.outputs
+        and bool(readers)
+        and all(_reads_channels_only(node, name, channels, index) for node in readers)
+    )
+
+
+def _channels_at_run_time(shape: str, index: GraphIndex) -> bool:
+    """Whether a `Reshape`'s `shape` takes its last entry, the channel count of a channels-last stack, at run
+    time: from a `Concat` whose last part the file does not fix (as `export.polyphase` writes it)."""
+    node = index.producers.get(shape)
+    return node is not None and node.op_type == "Concat" and index.constant(node.input[-1]) is None
+
+
+def _interleave_of(name: str, index: GraphIndex) -> str | None:
+    """The result of the polyphase interleave (`export.polyphase`) that tensor `name` is a phase of, or None.
+
+    From `name`, each tensor on the way is read by one of `_INTERLEAVE_OPS` (as its data) and otherwise by `Shape`s
+    only (the interleave reads its channel count so), every `Reshape` on the way takes its channel count at run
+    time (`_channels_at_run_time`), and at least one `Concat` stacks; the result is the first tensor read by
+    anything else."""
+    stacked = False
+    while name not in index.outputs:
+        readers = [node for node in index.consumers.get(name, []) if node.op_type != "Shape"]
+        if len(readers) != 1 or readers[0].op_type not in _INTERLEAVE_OPS:
+            break
+        node = readers[0]
+        if node.op_type != "Concat" and node.input[0] != name:
+            return None
+        if node.op_type == "Reshape" and not _channels_at_run_time(node.input[1], index):
+            return None
+        stacked = stacked or node.op_type == "Concat"
+        name = node.output[0]
+    return name if stacked else None
+
+
+def _phases_of(result: str, index: GraphIndex) -> set[str]:
+    """The tensors an interleave's `result` stacks: back through `_INTERLEAVE_OPS` (every input of a `Concat`,
+    the data input of the others) to the first tensor that none of them writes."""
+    node = index.producers.get(result)
+    if node is None or node.op_type not in _INTERLEAVE_OPS:
+        return {result}
+    sources = node.input if node.op_type == "Concat" else node.input[:1]
+    return set().union(*(_phases_of(name, index) for name in sources))
+
+
+def _keep(slices: list[Any], convs: list[Any], index: GraphIndex) -> None:
+    """Make each of `slices` keep MIN_INPUT_CHANNELS channels, and give each of `convs` (which read them) zero
+    weights for the added ones."""
     from onnx import numpy_helper
 
-    name = slice_node.output[0]
-    readers = index.consumers.get(name, [])
-    if channels >= MIN_INPUT_CHANNELS or name in index.outputs or not readers:
-        return 0
-    if not all(_reads_channels_only(node, name, channels, index) for node in readers):
-        return 0
-    ends = numpy_helper.from_array(np.array([MIN_INPUT_CHANNELS], np.int64), f"{name}/narrow_ends_wide")
-    index.graph.initializer.append(ends)
-    slice_node.input[2] = ends.name
-    convs = [node for node in readers if node.op_type == "Conv"]
+    for slice_node in slices:
+        ends = numpy_helper.from_array(
+            np.array([MIN_INPUT_CHANNELS], np.int64), f"{slice_node.output[0]}/narrow_ends_wide"
+        )
+        index.graph.initializer.append(ends)
+        slice_node.input[2] = ends.name
     for conv in convs:
         weight = numpy_helper.to_array(index.initializers[conv.input[1]])
         padding = ((0, 0), (0, MIN_INPUT_CHANNELS - weight.shape[1]), (0, 0), (0, 0))
@@ -154,7 +204,45 @@ def _keep_for_convolutions(slice_node: Any, channels: int, index: GraphIndex) ->
         index.graph.initializer.append(wide)
         index.initializers[wide.name] = wide
         conv.input[1] = wide.name
-    return len(convs)
+
+
+def _convolutions_slice(name: str, index: GraphIndex) -> Any:
+    """A copy of the narrowing `Slice` of tensor `name`, inserted after it, that the convolutions reading `name`
+    read instead. Why: the channel `Slice`s reading `name` stay on the narrow tensor, where onnxruntime fuses
+    those that split it into one `Split`."""
+    from onnx import helper
+
+    narrowing = index.producers[name]
+    copy = helper.make_node(
+        "Slice", list(narrowing.input), [f"{name}/for_convolutions"], name=f"{narrowing.name}_conv"
+    )
+    position = next(i for i, node in enumerate(index.graph.node) if node is narrowing)
+    index.graph.node.insert(position + 1, copy)
+    for conv in [node for node in index.consumers[name] if node.op_type == "Conv"]:
+        conv.input[0] = copy.output[0]
+    return index.graph.node[position + 1]
+
+
+def _keep_for_convolutions(narrowings: list[tuple[str, int]], index: GraphIndex) -> None:
+    """Keep MIN_INPUT_CHANNELS channels of each narrowed tensor of `narrowings` (name, channels) that only
+    convolutions read, directly or as a phase of an interleave all of whose phases are such (module docstring)."""
+    channels_of = dict(narrowings)
+    interleaves: dict[str, list[str]] = {}
+    for name, channels in narrowings:
+        if _read_only_by_convolutions(name, channels, index):
+            convs = [node for node in index.consumers[name] if node.op_type == "Conv"]
+            slices = [node.op_type == "Slice" for node in index.consumers[name]]
+            _keep([_convolutions_slice(name, index) if any(slices) else index.producers[name]], convs, index)
+            continue
+        result = _interleave_of(name, index)
+        if result is not None:
+            interleaves.setdefault(result, []).append(name)
+    for result, phases in interleaves.items():
+        widths = {channels_of[name] for name in phases}
+        whole = _phases_of(result, index) == set(phases) and len(widths) == 1
+        if whole and _read_only_by_convolutions(result, widths.pop(), index):
+            convs = [node for node in index.consumers[result] if node.op_type == "Conv"]
+            _keep([index.producers[name] for name in phases], convs, index)
 
 
 def _drop_unused_initializers(graph: Any) -> None:
@@ -185,7 +273,6 @@ def widen_narrow_layers(graph: Any) -> int:
     del graph.node[:]
     graph.node.extend(nodes)
     index = GraphIndex(graph)
-    for name, channels in narrowings:
-        _keep_for_convolutions(index.producers[name], channels, index)
+    _keep_for_convolutions(narrowings, index)
     _drop_unused_initializers(graph)
     return len(narrowings)

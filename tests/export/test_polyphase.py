@@ -10,6 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import onnx
 import pytest
 import torch
@@ -189,6 +190,30 @@ def test_onnxruntime_runs_the_int8_interleaves_without_layout_transposes(
     phases = [n for n in graph.node if n.op_type == "QLinearConv" and n.name.startswith(tuple(scopes))]
     assert len(phases) == PHASES
     assert not [n.name for n in phases if "Transpose" in consumers.get(n.output[0], [])]
+
+
+def test_its_narrow_layers_read_four_channels_wide_give_the_same_disparity_bit_for_bit(
+    polyphase_export,
+) -> None:  # type: ignore[no-untyped-def]
+    import onnxruntime as ort
+
+    from export.onnx_export import read_rgb
+    from export.widen_layers import MIN_INPUT_CHANNELS, widen_narrow_layers
+    from service.contract import CPU_EP, INPUT_NAME
+
+    model = onnx.load(str(polyphase_export.output))
+    feed = {INPUT_NAME: read_rgb(KITTI_LEFT)[None]}
+    expected = ort.InferenceSession(model.SerializeToString(), providers=[CPU_EP]).run(None, feed)
+    widen_narrow_layers(model.graph)
+    initializers = {t.name: onnx.numpy_helper.to_array(t) for t in model.graph.initializer}
+    ends = [
+        initializers[n.input[2]][0] for n in model.graph.node if n.op_type == "Slice" and "/narrow" in n.name
+    ]
+    # nine disparities read by convolutions (two of them through a 4-wide copy), the 4 phases of 8 up-samplings
+    assert ends.count(MIN_INPUT_CHANNELS) == 9 + 8 * 4
+    got = ort.InferenceSession(model.SerializeToString(), providers=[CPU_EP]).run(None, feed)
+    for want, have in zip(expected, got, strict=True):
+        np.testing.assert_array_equal(have, want)
 
 
 def test_auto_is_polyphase_where_onnxruntime_runs_the_model() -> None:

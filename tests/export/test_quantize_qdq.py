@@ -121,40 +121,28 @@ def test_the_qdq_graph_quantizes_the_layers_and_moves_their_tensors_as_uint8(qdq
     assert shapes and not [node for node in shapes if node is not None and node.op_type == "DequantizeLinear"]
 
 
-def test_the_disparities_read_only_by_convolutions_are_read_four_channels_wide(qdq) -> None:
+def test_every_convolution_but_the_first_reads_four_channels_or_more(qdq) -> None:
     from onnx import numpy_helper
 
     graph = onnx.load(str(qdq[0])).graph
     producers = {output: node for node in graph.node for output in node.output}
     initializers = {tensor.name: tensor for tensor in graph.initializer}
-    widths = {
-        node.name.split("/")[-3]: int(numpy_helper.to_array(initializers[node.input[2]])[0])
-        for node in graph.node
-        if node.op_type == "Slice" and node.name.endswith("/Relu/narrow")
+    narrowings = [node for node in graph.node if node.op_type == "Slice" and "/narrow" in node.name]
+    wide = {
+        node.name.split("/")[-3]
+        for node in narrowings
+        if int(numpy_helper.to_array(initializers[node.input[2]])[0]) == MIN_INPUT_CHANNELS
     }
-    # the seven initial disparities and the two coarser refined ones (export.widen_layers); not the output
-    kept = {name for name, width in widths.items() if width == MIN_INPUT_CHANNELS}
-    assert kept == {f"disp{scale}" for scale in range(7)} | {"r_res1", "r_res2"}
-    assert widths["r_res0"] == 1
-    # and every convolution reading one of them (through its quantization) takes 4 channels
-    consumers: dict[str, list[onnx.NodeProto]] = {}
-    for node in graph.node:
-        for name in node.input:
-            consumers.setdefault(name, []).append(node)
-
-    def readers(name: str) -> list[onnx.NodeProto]:
-        found = []
-        for node in consumers.get(name, []):
-            found += (
-                readers(node.output[0]) if node.op_type in ("QuantizeLinear", "DequantizeLinear") else [node]
-            )
-        return found
-
-    slices = [n for n in graph.node if n.name.endswith("/Relu/narrow") and n.name.split("/")[-3] in kept]
-    convs = [conv for piece in slices for conv in readers(piece.output[0]) if conv.op_type == "Conv"]
-    assert len(convs) >= len(slices)
-    assert {int(initializers[producers[conv.input[1]].input[0]].dims[1]) for conv in convs} == {
-        MIN_INPUT_CHANNELS
+    # the disparities, and the up-sampled ones through their interleaves; not the output (export.widen_layers)
+    disparities = {f"disp{scale}" for scale in range(7)} | {f"updisp{scale}" for scale in range(1, 7)}
+    assert wide == disparities | {"r_res1", "r_res2", "upres1", "upres2"}
+    inputs = {
+        node.name: int(initializers[producers[node.input[1]].input[0]].dims[1])
+        for node in graph.node
+        if node.op_type == "Conv"
+    }
+    assert {name for name, channels in inputs.items() if channels < MIN_INPUT_CHANNELS} == {
+        "/network/stem/conv1/Conv"
     }
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import onnx
 import onnxruntime as ort
+import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 from export.widen_layers import MIN_CHANNELS, MIN_INPUT_CHANNELS, widen_narrow_layers
@@ -105,9 +106,9 @@ def test_wide_grouped_and_unknown_layers_are_left_alone() -> None:
     assert widen_narrow_layers(computed.graph) == 0
 
 
-def _read_by_convolutions(extra_reader: bool) -> onnx.ModelProto:
-    """x (1, 4, 8, 8) -> layer = Relu(conv(x)), 2 channels, read by a convolution (-> out), a Slice of its second
-    channel (-> picked) and a Shape for its height (-> height); with `extra_reader`, by an Add too (-> doubled)."""
+def _read_by_convolutions(readers: tuple[str, ...]) -> onnx.ModelProto:
+    """x (1, 4, 8, 8) -> layer = Relu(conv(x)), 2 channels, read by a convolution (-> out), a Shape for its height
+    (-> height), and by each of `readers`: "slice" (its second channel -> picked), "add" (layer + layer -> doubled)."""
     a, a_tensors = _conv("a", "x", 4, 2, bias=True)
     head, head_tensors = _conv("head", "layer", 2, MIN_CHANNELS, bias=True)
     bounds = [numpy_helper.from_array(np.array([v], np.int64), f"pick_{i}") for i, v in enumerate((1, 2, 1))]
@@ -117,16 +118,17 @@ def _read_by_convolutions(extra_reader: bool) -> onnx.ModelProto:
         helper.make_node("Relu", ["a"], ["layer"], name="relu"),
         head,
         helper.make_node("Relu", ["head"], ["out"], name="head_relu"),
-        helper.make_node("Slice", ["layer", *(b.name for b in bounds)], ["picked"], name="pick"),
         helper.make_node("Shape", ["layer"], ["shape"], name="shape"),
         helper.make_node("Gather", ["shape", "two"], ["height"], name="height"),
     ]
     outputs = [
         helper.make_tensor_value_info("out", TensorProto.FLOAT, [1, MIN_CHANNELS, 8, 8]),
-        helper.make_tensor_value_info("picked", TensorProto.FLOAT, [1, 1, 8, 8]),
         helper.make_tensor_value_info("height", TensorProto.INT64, []),
     ]
-    if extra_reader:
+    if "slice" in readers:
+        nodes.append(helper.make_node("Slice", ["layer", *(b.name for b in bounds)], ["picked"], name="pick"))
+        outputs.append(helper.make_tensor_value_info("picked", TensorProto.FLOAT, [1, 1, 8, 8]))
+    if "add" in readers:
         nodes.append(helper.make_node("Add", ["layer", "layer"], ["doubled"], name="double"))
         outputs.append(helper.make_tensor_value_info("doubled", TensorProto.FLOAT, [1, 2, 8, 8]))
     graph = helper.make_graph(
@@ -139,27 +141,43 @@ def _read_by_convolutions(extra_reader: bool) -> onnx.ModelProto:
     return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
 
 
-def _kept(model: onnx.ModelProto) -> tuple[int, int]:
-    """The channels the layer's narrowing Slice keeps, and the input channels of the head's weight."""
+def _widths(model: onnx.ModelProto) -> tuple[int, int, int]:
+    """The channels the layer's narrowing Slice keeps, those of the Slice the head reads, and the input
+    channels of the head's weight."""
     initializers = {t.name: numpy_helper.to_array(t) for t in model.graph.initializer}
+    producers = {out: node for node in model.graph.node for out in node.output}
     narrowing = next(node for node in model.graph.node if node.name == "relu/narrow")
     head = next(node for node in model.graph.node if node.name == "head")
-    return int(initializers[narrowing.input[2]][0]), int(initializers[head.input[1]].shape[1])
+    read = producers[head.input[0]]
+    return (
+        int(initializers[narrowing.input[2]][0]),
+        int(initializers[read.input[2]][0]),
+        int(initializers[head.input[1]].shape[1]),
+    )
 
 
-def test_a_layer_read_only_by_convolutions_keeps_four_channels_with_the_same_outputs() -> None:
-    model = _read_by_convolutions(extra_reader=False)
+@pytest.mark.parametrize(
+    ("readers", "widths"),
+    [
+        ((), (MIN_INPUT_CHANNELS,) * 3),  # the narrowing itself is kept 4 wide
+        (("slice",), (2, MIN_INPUT_CHANNELS, MIN_INPUT_CHANNELS)),  # the head gets a 4-wide copy of it
+    ],
+)
+def test_a_layer_read_only_by_convolutions_is_read_four_channels_wide_with_the_same_outputs(
+    readers: tuple[str, ...], widths: tuple[int, int, int]
+) -> None:
+    model = _read_by_convolutions(readers)
     before = ort.InferenceSession(model.SerializeToString(), providers=[CPU_EP]).run(None, {"x": FEEDS["x"]})
     assert widen_narrow_layers(model.graph) == 1
-    assert _kept(model) == (MIN_INPUT_CHANNELS, MIN_INPUT_CHANNELS)
+    assert _widths(model) == widths
     onnx.checker.check_model(model)
     after = ort.InferenceSession(model.SerializeToString(), providers=[CPU_EP]).run(None, {"x": FEEDS["x"]})
-    assert after[1].shape == (1, 1, 8, 8) and int(after[2]) == 8
+    assert int(after[1]) == 8 and [a.shape for a in after] == [b.shape for b in before]
     for expected, got in zip(before, after, strict=True):
         np.testing.assert_array_equal(got, expected)  # zero weights on zero channels: the same sums
 
 
 def test_a_layer_with_another_reader_keeps_its_own_channels() -> None:
-    model = _read_by_convolutions(extra_reader=True)
+    model = _read_by_convolutions(("slice", "add"))
     assert widen_narrow_layers(model.graph) == 1
-    assert _kept(model) == (2, 2)
+    assert _widths(model) == (2, 2, 2)
