@@ -4,9 +4,6 @@ the scale; the graph gives the same output bit for bit; a divisor that is not a 
 
 from __future__ import annotations
 
-import io
-import warnings
-
 import numpy as np
 import onnx
 import onnxruntime as ort
@@ -16,6 +13,7 @@ from onnx import numpy_helper
 
 from export.band_qdq import quantize_scores
 from model.layers import correlation_1d
+from tests.export.qdq_graphs import quantized_module
 
 SHAPE = (1, 3, 4, 70)  # (B, C, H, W): 70 columns, so the blocks pad x and cut the result too
 MAX_DISP = 5
@@ -39,39 +37,14 @@ def _input(seed: int) -> dict[str, np.ndarray]:
     return {"x": np.random.default_rng(seed).standard_normal(SHAPE).astype(np.float32)}
 
 
-class _Reader:
-    def __init__(self) -> None:
-        self._feeds = iter([_input(seed) for seed in range(4)])
-
-    def get_next(self) -> dict[str, np.ndarray] | None:
-        return next(self._feeds, None)
-
-
 @pytest.fixture(scope="module")
 def qdq(tmp_path_factory: pytest.TempPathFactory) -> onnx.ModelProto:
     """`Correlated` quantized as `export.quantize_qdq` quantizes the network (the layers; the data movements of
     quantized tensors, which leaves the band's movements of the fp32 scores alone)."""
-    from onnxruntime.quantization import QuantFormat, QuantType, quantize_static
-
-    folder = tmp_path_factory.mktemp("band_qdq")
-    buffer = io.BytesIO()
     torch.manual_seed(0)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(
-            Correlated().eval(), (torch.from_numpy(_input(0)["x"]),), buffer, input_names=["x"], dynamo=False
-        )
-    (folder / "fp32.onnx").write_bytes(buffer.getvalue())
-    quantize_static(
-        str(folder / "fp32.onnx"),
-        str(folder / "qdq.onnx"),
-        _Reader(),
-        quant_format=QuantFormat.QDQ,
-        op_types_to_quantize=["Conv", "Relu", "Transpose", "Reshape", "Gather", "Slice"],
-        activation_type=QuantType.QUInt8,
-        weight_type=QuantType.QInt8,
-    )
-    return onnx.load(str(folder / "qdq.onnx"))
+    feeds = [_input(seed) for seed in range(4)]
+    ops = ["Conv", "Relu", "Transpose", "Reshape", "Gather", "Slice"]
+    return quantized_module(Correlated(), feeds, tmp_path_factory.mktemp("band_qdq"), ops)
 
 
 def _moved(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int]:

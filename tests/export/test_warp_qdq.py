@@ -5,8 +5,6 @@ non-zero zero point is left alone; onnxruntime then gathers every warp's rows as
 
 from __future__ import annotations
 
-import io
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +16,7 @@ from onnx import numpy_helper
 
 from export.warp_qdq import dequantize_warps
 from model.layers import warp_left, warp_right
+from tests.export.qdq_graphs import quantized_module
 
 SHAPE = (1, 3, 6, 16)  # (B, C, H, W)
 #: The corners of the two warps
@@ -43,42 +42,12 @@ def _inputs(seed: int) -> dict[str, np.ndarray]:
     return {"x": rng.standard_normal(SHAPE).astype(np.float32), "disp": disp}
 
 
-class _Reader:
-    def __init__(self) -> None:
-        self._feeds = iter([_inputs(seed) for seed in range(4)])
-
-    def get_next(self) -> dict[str, np.ndarray] | None:
-        return next(self._feeds, None)
-
-
 def _quantized(folder: Path, back: bool) -> onnx.ModelProto:
     """`Warped(back)` quantized as `export.quantize_qdq` quantizes the network: the layer, and the warps' data
     movements as uint8."""
-    from onnxruntime.quantization import QuantFormat, QuantType, quantize_static
-
-    buffer = io.BytesIO()
     torch.manual_seed(0)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(
-            Warped(back).eval(),
-            tuple(torch.from_numpy(v) for v in _inputs(0).values()),
-            buffer,
-            input_names=["x", "disp"],
-            opset_version=17,
-            dynamo=False,
-        )
-    (folder / "fp32.onnx").write_bytes(buffer.getvalue())
-    quantize_static(
-        str(folder / "fp32.onnx"),
-        str(folder / "qdq.onnx"),
-        _Reader(),
-        quant_format=QuantFormat.QDQ,
-        op_types_to_quantize=["Conv", "Relu", "Transpose", "Reshape", "Gather"],
-        activation_type=QuantType.QUInt8,
-        weight_type=QuantType.QInt8,
-    )
-    return onnx.load(str(folder / "qdq.onnx"))
+    feeds = [_inputs(seed) for seed in range(4)]
+    return quantized_module(Warped(back), feeds, folder, ["Conv", "Relu", "Transpose", "Reshape", "Gather"])
 
 
 @pytest.fixture(scope="module")
