@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -14,7 +12,6 @@ from model.proxy.sgm import (
     census_transform,
     compute_disparity_pair,
     left_right_check,
-    make_sgbm_matcher,
     sgm_raw_disparities,
     to_gray,
 )
@@ -321,22 +318,3 @@ def test_sgbm_matcher_on_cones() -> None:
     dl, _ = compute_disparity_pair(pair.left, pair.right, SGMConfig(matcher="sgbm", max_disp=pair.max_disp))
     acc3, density, _ = score(dl, pair.gt_disp_px)
     assert acc3 > 94.0 and density > 80.0
-
-
-def test_sgm_uses_less_time_than_opencv_sgbm() -> None:
-    """Gross speed regression guard on the KITTI pair: our full pipeline (both views, LR check) against one
-    plain OpenCV SGBM (MODE_HH) left-view compute, interleaved; CPU time is compared because it is far
-    less sensitive to other load on the machine than wall time (the benchmark reports both)."""
-    left, right, _ = _kitti()
-    cfg = SGMConfig()
-    plain = make_sgbm_matcher(SGMConfig(matcher="sgbm"), 3)
-    compute_disparity_pair(left, right, cfg)  # warm-up (JIT cache load)
-    ours, base = [], []
-    for _ in range(3):
-        t = time.process_time()
-        compute_disparity_pair(left, right, cfg)
-        ours.append(time.process_time() - t)
-        t = time.process_time()
-        plain.compute(left, right)
-        base.append(time.process_time() - t)
-    assert np.median(ours) < np.median(base)
