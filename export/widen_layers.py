@@ -17,8 +17,8 @@ above) with zero weights for them: the same sums again. Its `Slice` keeps them, 
 it too, a copy of that `Slice` does, for the convolutions only (onnxruntime fuses slices that split a tensor into
 one `Split`). The phases of a polyphase interleave (`export.polyphase`, which reads its channel count at run
 time) are kept so together, where only such convolutions read the interleaved result. Why: onnxruntime's int8
-convolution takes a slow path for 1 or 2 input channels (a 3x3 convolution to 32 channels at 384x1280: 10.9 ms
-with 2, 5.5 ms with 4; docs/benchmarks.md).
+convolution takes a slow path for 1 to 3 input channels (`python -m benchmarks.int8_conv`; the figures are in
+docs/benchmarks.md).
 
 A layer is widened only when every one of its convolutions has its weight (and bias, if any) as an initializer,
 `group` 1, and the same output channel count; its initializers are copied, never changed in place (another node
@@ -35,8 +35,8 @@ from export.graph_index import GraphIndex
 
 #: Output channels a narrow layer is widened to.
 MIN_CHANNELS = 16
-#: Channels a widened layer keeps for readers that are all convolutions (module docstring): the fastest of 1, 2,
-#: 4, 8 and 16 input channels for onnxruntime's int8 convolution.
+#: Channels a widened layer keeps for readers that are all convolutions (module docstring): the fastest input
+#: channel count for onnxruntime's int8 convolution (`benchmarks.int8_conv`).
 MIN_INPUT_CHANNELS = 4
 #: The layout operators of a polyphase interleave, from its phases to its result (`export.polyphase`).
 _INTERLEAVE_OPS = ("Transpose", "Unsqueeze", "Concat", "Reshape")
