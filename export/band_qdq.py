@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from export.graph_index import GraphIndex
+from export.graph_index import GraphIndex, drop_unread, drop_unused_initializers, forget_value_info
 
 #: The data movements of the band (module docstring).
 _MOVES = ("Reshape", "Pad", "Slice", "Transpose")
@@ -76,8 +76,8 @@ def _chain(index: GraphIndex, quantize: Any) -> _Chain | None:
 
 
 def _requantize(graph: Any, quantize: Any, chain: _Chain, scale: np.ndarray) -> None:
-    """Rewrite `chain` (`_chain`) so that `quantize`, of scale `scale`, quantizes its scores and its movements
-    carry uint8."""
+    """Rewrite `chain` (`_chain`) in place so that `quantize`, of scale `scale`, quantizes its scores and its
+    movements carry uint8. In place, not by rebuilding the node list: the caller's nodes stay the graph's."""
     from onnx import helper, numpy_helper
 
     folded = f"{quantize.input[1]}_times_{chain.divisor:g}"
@@ -94,27 +94,20 @@ def _requantize(graph: Any, quantize: Any, chain: _Chain, scale: np.ndarray) -> 
             move.input.append(zero_point)  # the quantized 0
         source = move.output[0]
     chain.moves[-1].output[0] = quantize.output[0]
-    gone = {id(quantize), id(chain.divide)}
-    nodes = [node for node in graph.node if id(node) not in gone]
-    divisor = chain.divide.input[1] if chain.divide is not None else None
-    if divisor is not None and divisor not in {name for node in nodes for name in node.input}:
-        nodes = [node for node in nodes if divisor not in node.output]  # its Constant, read by nothing else
-        kept = [tensor for tensor in graph.initializer if tensor.name != divisor]
-        del graph.initializer[:]
-        graph.initializer.extend(kept)
-    first = next(i for i, node in enumerate(nodes) if node is chain.moves[0])
-    nodes.insert(
+    for node in (quantize, chain.divide):
+        if node is not None:
+            graph.node.remove(node)
+    first = next(i for i, node in enumerate(graph.node) if node is chain.moves[0])
+    graph.node.insert(
         first,
         helper.make_node("QuantizeLinear", [chain.scores, folded, zero_point], [quantized], name=quantized),
     )
-    del graph.node[:]
-    graph.node.extend(nodes)
 
 
 def quantize_scores(graph: Any) -> int:
     """Move each `QuantizeLinear` of `graph` (an `onnx.GraphProto` of a QDQ model, changed in place) that reads a
     `MatMul`'s output through data movements and a power-of-two division to that output (module docstring); the
-    number moved. Only quantizations with a scalar scale and zero point are moved."""
+    number moved. Only quantizations with a scalar scale and zero point are moved; the divisors left unread go."""
     moved = 0
     index = GraphIndex(graph)
     for quantize in [node for node in graph.node if node.op_type == "QuantizeLinear"]:
@@ -125,9 +118,9 @@ def quantize_scores(graph: Any) -> int:
             continue
         renamed = {node.output[0] for node in chain.moves} | {chain.divide.output[0] if chain.divide else ""}
         _requantize(graph, quantize, chain, scale)
-        kept = [info for info in graph.value_info if info.name not in renamed]  # now uint8, or gone
-        del graph.value_info[:]
-        graph.value_info.extend(kept)
+        forget_value_info(graph, renamed)  # now uint8, or gone
         moved += 1
         index = GraphIndex(graph)  # afresh: the rewrite changed the graph
+    drop_unread(graph, ("Constant",))  # the divisors, not left for onnxruntime to warn about
+    drop_unused_initializers(graph)
     return moved

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from export.graph_index import GraphIndex
+from export.graph_index import GraphIndex, drop_unread
 
 #: Pads of a 4-D Pad: (begin N, C, H, W, end N, C, H, W); a Conv's: (begin H, W, end H, W).
 _PAD_LENGTH = 8
@@ -86,16 +86,5 @@ def fold_pads_into_convs(graph: Any) -> int:
         conv.input[0] = pad.input[0]
         graph.node.remove(pad)
         folded += 1
-    _drop_unread(graph, index.outputs)
+    drop_unread(graph, _PURE)  # the folded pads' sources
     return folded
-
-
-def _drop_unread(graph: Any, outputs: set[str]) -> None:
-    """Remove nodes without side effects whose outputs nothing reads any more (the folded pads' sources)."""
-    while True:
-        read = {name for node in graph.node for name in node.input} | outputs
-        dead = [node for node in graph.node if node.op_type in _PURE and not set(node.output) & read]
-        if not dead:
-            return
-        for node in dead:
-            graph.node.remove(node)

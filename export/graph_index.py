@@ -1,7 +1,9 @@
-"""Look-ups over an exported ONNX graph, shared by the graph rewrites of `export`: `GraphIndex`.
+"""Look-ups over an exported ONNX graph and the clean-up after a rewrite, shared by the graph rewrites of `export`.
 
-Its tensors' producers and readers by name, and the value of any tensor the file fixes (`GraphIndex.constant`),
-which the rewrites need to know that a pad, a slice's bounds or a divisor is what they assume.
+`GraphIndex`: a graph's tensors' producers and readers by name, and the value of any tensor the file fixes
+(`GraphIndex.constant`), which the rewrites need to know that a pad, a slice's bounds or a divisor is what they
+assume. `drop_unread`, `drop_unused_initializers`, `forget_value_info`: what a rewrite leaves behind, removed, so
+that the file holds no dead nodes and onnxruntime warns about nothing at load.
 """
 
 from __future__ import annotations
@@ -69,3 +71,31 @@ class GraphIndex:
         model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", _ONNX_OPSET)])
         values: Any = ReferenceEvaluator(model).run(None, {})  # a list of arrays (its stub says otherwise)
         return np.asarray(values[0])
+
+
+def drop_unread(graph: Any, op_types: tuple[str, ...]) -> None:
+    """Remove from `graph` (in place) every node of `op_types` whose outputs nothing reads (no node and no graph
+    output), until none is left: a removed node's inputs may leave others unread. Only for side-effect-free ops."""
+    outputs = {value.name for value in graph.output}
+    while True:
+        read = {name for node in graph.node for name in node.input} | outputs
+        dead = [node for node in graph.node if node.op_type in op_types and not set(node.output) & read]
+        if not dead:
+            return
+        for node in dead:
+            graph.node.remove(node)
+
+
+def drop_unused_initializers(graph: Any) -> None:
+    """Remove from `graph` (in place) the initializers that no node and no graph output reads."""
+    used = {name for node in graph.node for name in node.input} | {value.name for value in graph.output}
+    kept = [tensor for tensor in graph.initializer if tensor.name in used]
+    del graph.initializer[:]
+    graph.initializer.extend(kept)
+
+
+def forget_value_info(graph: Any, names: set[str]) -> None:
+    """Remove from `graph` (in place) the recorded types and shapes of tensors `names` (retyped or gone)."""
+    kept = [info for info in graph.value_info if info.name not in names]
+    del graph.value_info[:]
+    graph.value_info.extend(kept)

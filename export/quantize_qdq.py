@@ -5,8 +5,8 @@ so the NNCF route of `export.quantize` cannot be served. Route: `onnxruntime.qua
 format on the convolutions, their sums and their ReLUs (onnxruntime fuses each convolution into a `QLinearConv`,
 each sum into a `QLinearAdd`, and drops each ReLU into the quantization of the tensor before it; the correlation's
 products stay fp32, its band is cut out as uint8, `export.band_qdq`, and the warps' interpolation weights go into
-the dequantization of their gathered rows, `export.warp_qdq`), per-channel symmetric int8 weights, uint8 activations, MinMax calibration on real frames
-(each at its own size). The weights have 7 bits (`reduce_range`, recorded as overflow_fix `enable`) or 8
+the dequantization of their gathered rows, `export.warp_qdq`), per-channel symmetric int8 weights, uint8
+activations, MinMax calibration on real frames (each at its own size). The weights have 7 bits (`reduce_range`, recorded as overflow_fix `enable`) or 8
 (`disable`); `auto` takes 8 where this CPU has exact int8 dot products (VNNI, AMX) and 7 elsewhere
 (`resolve_qdq_overflow_fix`). Why: without VNNI onnxruntime, like oneDNN, sums the u8 x s8 pairs in a saturating
 16-bit intermediate (`service.engine.cpu`, and `quantize_static`'s own docstring); 7-bit weights keep every pair

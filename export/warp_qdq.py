@@ -20,13 +20,12 @@ tensor in the pixels' order, as `_sample_horizontal` forms it.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from export.graph_index import GraphIndex
+from export.graph_index import GraphIndex, drop_unread, forget_value_info
 
 #: What may stand between the sum of two corners and the `Gather` of its rows: the view changes of
 #: `_sample_horizontal` (to and from channels-last pixel rows, and its cast back to the input's dtype).
@@ -186,15 +185,6 @@ def _sum_grid(g: _Graph, add: Any) -> None:
         g.grids[add.output[0]] = grids[0]
 
 
-def _unread(g: _Graph) -> Iterator[Any]:
-    """The `DequantizeLinear` nodes that nothing reads any more (a folded corner's former rows)."""
-    read = {name for node in g.nodes for name in node.input}
-    outputs = {output.name for output in g.graph.output}
-    for node in g.nodes:
-        if node.op_type == "DequantizeLinear" and not ({*node.output} & (read | outputs)):
-            yield node
-
-
 def dequantize_warps(graph: Any) -> int:
     """Fold the warp corners of `graph` (an `onnx.GraphProto` of a QDQ model, changed in place) into per-axis
     dequantizations (module docstring); the number of corners folded. Nodes stay in topological order."""
@@ -207,10 +197,8 @@ def dequantize_warps(graph: Any) -> int:
         g.nodes.append(node)
         if node.op_type == "Add":
             _sum_grid(g, node)
-    unread = {id(node) for node in _unread(g)}
     del graph.node[:]
-    graph.node.extend(node for node in g.nodes if id(node) not in unread)
-    kept = [info for info in graph.value_info if info.name not in g.retyped]  # recorded as fp32
-    del graph.value_info[:]
-    graph.value_info.extend(kept)
+    graph.node.extend(g.nodes)
+    drop_unread(graph, ("DequantizeLinear",))  # the folded corners' former rows
+    forget_value_info(graph, g.retyped)  # recorded as fp32
     return folded

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from export.graph_index import GraphIndex
+from export.graph_index import GraphIndex, drop_unused_initializers
 
 #: Output channels a narrow layer is widened to.
 MIN_CHANNELS = 16
@@ -231,8 +231,8 @@ def _keep_for_convolutions(narrowings: list[tuple[str, int]], index: GraphIndex)
     for name, channels in narrowings:
         if _read_only_by_convolutions(name, channels, index):
             convs = [node for node in index.consumers[name] if node.op_type == "Conv"]
-            slices = [node.op_type == "Slice" for node in index.consumers[name]]
-            _keep([_convolutions_slice(name, index) if any(slices) else index.producers[name]], convs, index)
+            sliced = any(node.op_type == "Slice" for node in index.consumers[name])
+            _keep([_convolutions_slice(name, index) if sliced else index.producers[name]], convs, index)
             continue
         result = _interleave_of(name, index)
         if result is not None:
@@ -243,13 +243,6 @@ def _keep_for_convolutions(narrowings: list[tuple[str, int]], index: GraphIndex)
         if whole and _read_only_by_convolutions(result, widths.pop(), index):
             convs = [node for node in index.consumers[result] if node.op_type == "Conv"]
             _keep([index.producers[name] for name in phases], convs, index)
-
-
-def _drop_unused_initializers(graph: Any) -> None:
-    used = {name for node in graph.node for name in node.input} | {value.name for value in graph.output}
-    kept = [tensor for tensor in graph.initializer if tensor.name in used]
-    del graph.initializer[:]
-    graph.initializer.extend(kept)
 
 
 def widen_narrow_layers(graph: Any) -> int:
@@ -274,5 +267,5 @@ def widen_narrow_layers(graph: Any) -> int:
     graph.node.extend(nodes)
     index = GraphIndex(graph)
     _keep_for_convolutions(narrowings, index)
-    _drop_unused_initializers(graph)
+    drop_unused_initializers(graph)
     return len(narrowings)

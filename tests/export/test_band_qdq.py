@@ -4,6 +4,8 @@ the scale; the graph gives the same output bit for bit; a divisor that is not a 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import onnx
 import onnxruntime as ort
@@ -33,6 +35,18 @@ class Correlated(torch.nn.Module):
         return self.after(corr)
 
 
+class TwiceCorrelated(Correlated):
+    """`Correlated`, and the other way round too (b against a), each through a convolution, summed."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.back = torch.nn.Conv2d(2 * MAX_DISP + 1, 4, 3, padding=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        a, b = torch.relu(self.a(x)), torch.relu(self.b(x))
+        return self.after(correlation_1d(a, b, MAX_DISP)) + self.back(correlation_1d(b, a, MAX_DISP))
+
+
 def _input(seed: int) -> dict[str, np.ndarray]:
     return {"x": np.random.default_rng(seed).standard_normal(SHAPE).astype(np.float32)}
 
@@ -45,6 +59,20 @@ def qdq(tmp_path_factory: pytest.TempPathFactory) -> onnx.ModelProto:
     feeds = [_input(seed) for seed in range(4)]
     ops = ["Conv", "Relu", "Transpose", "Reshape", "Gather", "Slice"]
     return quantized_module(Correlated(), feeds, tmp_path_factory.mktemp("band_qdq"), ops)
+
+
+def test_two_correlations_are_both_rewritten_bit_for_bit(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    feeds = [_input(seed) for seed in range(4)]
+    ops = ["Conv", "Relu", "Transpose", "Reshape", "Gather", "Slice"]
+    twice = quantized_module(TwiceCorrelated(), feeds, tmp_path, ops)
+    moved, count = _moved(twice)
+    assert count == 2
+    matmuls = {node.output[0] for node in moved.graph.node if node.op_type == "MatMul"}
+    readers = [node.op_type for node in moved.graph.node if set(node.input) & matmuls]
+    assert len(matmuls) == 2 and readers == ["QuantizeLinear"] * 2
+    onnx.checker.check_model(moved, full_check=True)
+    np.testing.assert_array_equal(_run(moved, 5), _run(twice, 5))
 
 
 def _moved(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int]:
