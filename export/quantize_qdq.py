@@ -5,7 +5,8 @@ so the NNCF route of `export.quantize` cannot be served. Route: `onnxruntime.qua
 format on the convolutions, their sums and their ReLUs (onnxruntime fuses each convolution into a `QLinearConv`,
 each sum into a `QLinearAdd`, and drops each ReLU into the quantization of the tensor before it; the correlation's
 products stay fp32, its band is cut out as uint8, `export.band_qdq`, and the warps' interpolation weights go into
-the dequantization of their gathered rows, `export.warp_qdq`), per-channel symmetric int8 weights, uint8
+the dequantization of their gathered rows, `export.warp_qdq`, and the refinement's |F - w(F)| is summed on
+uint8, `export.absdiff_qdq`), per-channel symmetric int8 weights, uint8
 activations, MinMax calibration on real frames (each at its own size). The weights have 7 bits (`reduce_range`, recorded as overflow_fix `enable`) or 8
 (`disable`); `auto` takes 8 where this CPU has exact int8 dot products (VNNI, AMX) and 7 elsewhere
 (`resolve_qdq_overflow_fix`). Why: without VNNI onnxruntime, like oneDNN, sums the u8 x s8 pairs in a saturating
@@ -42,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from export.absdiff_qdq import quantize_abs_differences
 from export.band_qdq import quantize_scores
 from export.onnx_export import ExportError, check_contract, read_rgb
 from export.quantize import (
@@ -131,6 +133,7 @@ def _write_qdq(fp32_model: Path, target: Path, calibration_images: Sequence[Path
     model = onnx.load(str(target))
     read_shapes_before_dequantize(model.graph)
     dequantize_warps(model.graph)
+    quantize_abs_differences(model.graph)
     quantize_scores(model.graph)
     onnx.save(model, str(target))
     return sum(1 for node in model.graph.node if node.op_type == "QuantizeLinear")

@@ -1,7 +1,7 @@
 """`mrm-export --quantize int8 --int8-backend onnxruntime` (export/quantize_qdq.py): one QDQ file that the
 service serves on the CPU EP, within the 1 % bar on held-out frames; its quantized sums and ReLUs, its warps'
-weights in their dequantization, and its shapes read before dequantizing; where `auto` picks it; its 7- or 8-bit
-weights; what it refuses."""
+weights in their dequantization, its reconstruction error on uint8, and its shapes read before dequantizing;
+where `auto` picks it; its 7- or 8-bit weights; what it refuses."""
 
 from __future__ import annotations
 
@@ -172,6 +172,14 @@ def test_the_three_warps_dequantize_their_gathered_rows_with_their_weights(qdq) 
         and node.name.startswith("/network/")  # the flip blend's products (outside the network) are not warps
         and any(name in dequantized and gathered(producers[name].input[0]) for name in node.input)
     ]
+
+
+def test_the_reconstruction_error_is_summed_on_uint8(qdq) -> None:
+    graph = onnx.load(str(qdq[0])).graph
+    # e_L's |F - w(F)| (export.absdiff_qdq): no fp32 absolute value is left in the network, and one negated scale
+    assert not [node for node in graph.node if node.op_type == "Abs" and node.name.startswith("/network/")]
+    negated = [tensor for tensor in graph.initializer if tensor.name.endswith("_negated")]
+    assert len(negated) == 1 and float(onnx.numpy_helper.to_array(negated[0])) < 0
 
 
 def _node(op: str, inputs: list[str], name: str) -> onnx.NodeProto:
