@@ -16,7 +16,8 @@ frame (KITTI 2015 000046_10, 1242x375, shipped as package data in `export/verify
 
 each with every thread count of `--threads` and with the flip-averaging model (`--model`) and the single-pass
 model (`--model-noflip`) when given. `http` starts a real `mrm-serve` on 127.0.0.1 (default settings: the
-service picks its provider) with the flip model (`http-int8`: the int8 flip model) and POSTs the frame file itself as multipart, asking for the
+service picks its provider) with each of those models (`http-int8`: the int8 ones) and POSTs the frame file
+itself as multipart, asking for the
 service's default 16-bit PNG answer, each request followed by the same inference in this process: the `ovh ms`
 column is served p50 minus in-process p50 (HTTP, multipart, decode, encode, thread hops); its cold start is
 the time from process start to `/readyz` 200.
@@ -344,17 +345,20 @@ def run_http(
     warmup: int,
     runs: int,
     ready_timeout_s: float,
+    *,
+    flip: bool = True,
 ) -> Result:
     """POST /v1/depth (multipart field `image`, 16-bit PNG answer: the service's defaults) to a fresh
     `mrm-serve`, each request followed by the same inference in this process (`service.engine.session` with the
     service's default settings, on the decoded upload). The latency is the client's; the overhead, served p50
     minus in-process p50, is what HTTP, multipart parsing, decoding, encoding and thread hops add. The error
-    figure comes from one more request for the float32 .npy answer."""
+    figure comes from one more request for the float32 .npy answer. `flip`: whether `model` averages a flipped
+    pass (its floor is two passes)."""
     import httpx
 
     from service.engine.session import SessionConfig, load_session
 
-    base = Result(name, "?", "service default", threads, True, str(model))
+    base = Result(name, "?", "service default", threads, flip, str(model))
     files = {"image": ("frame", upload, media_type(upload))}
     try:
         port = free_port()
@@ -390,7 +394,7 @@ def run_http(
         provider=str(info.get("provider", "?")),
         load_s=cold_start_s,
         timing=timing,
-        floor_s=floor.seconds(True, threads),
+        floor_s=floor.seconds(flip, threads),
         rel_err=rel,
         max_abs_err_px=max_abs,
         overhead_s=timing.median_s - local_timing.median_s,
@@ -510,7 +514,6 @@ def run_bench(plan: Plan, command: str) -> Report:
         for flip, key in variants
         for name in plan.configs
         for threads in ((max_threads,) if name in HTTP_CONFIGS else plan.threads)
-        if name not in HTTP_CONFIGS or flip
     ]
     results: list[Result] = []
     references: dict[bool, np.ndarray] = {}
@@ -518,7 +521,7 @@ def run_bench(plan: Plan, command: str) -> Report:
         if flip not in references:
             references[flip] = reference_disparity(plan.models[key], image, max_threads)
         if name in HTTP_CONFIGS:
-            results.append(_http_job(plan, name, threads, upload, references[flip], floor))
+            results.append(_http_job(plan, (name, flip, key), threads, upload, references[flip], floor))
             continue
         provider, _, needs_int8 = ENGINE_CONFIGS[name]
         model = plan.models.get(("int8" if flip else "int8-noflip") if needs_int8 else key)
@@ -538,17 +541,28 @@ def run_bench(plan: Plan, command: str) -> Report:
 
 
 def _http_job(
-    plan: Plan, name: str, threads: int, upload: bytes, reference: np.ndarray, floor: Floor
+    plan: Plan, job: tuple[str, bool, str], threads: int, upload: bytes, reference: np.ndarray, floor: Floor
 ) -> Result:
-    """One HTTP configuration: the flip model (or the int8 one) served; `reference` is the fp32 flip model's
-    `cpu-fp32` disparity of the upload (the frame decoded as the service decodes it)."""
-    model = plan.models.get("int8" if HTTP_CONFIGS[name] else "flip")
+    """One HTTP configuration, `job` = (name, flip, the fp32 model's role): that model (or its int8 one)
+    served; `reference` is the fp32 model's `cpu-fp32` disparity of the upload (the frame decoded as the service
+    decodes it)."""
+    name, flip, key = job
+    model = plan.models.get(("int8" if flip else "int8-noflip") if HTTP_CONFIGS[name] else key)
     if console_script("mrm-serve") is None:
-        return skipped(name, threads, True, "mrm-serve is not installed")
+        return skipped(name, threads, flip, "mrm-serve is not installed")
     if model is None:
-        return skipped(name, threads, True, "no int8 model given")
+        return skipped(name, threads, flip, "no int8 model given")
     return run_http(
-        name, model, upload, reference, floor, threads, plan.warmup, plan.runs, plan.ready_timeout_s
+        name,
+        model,
+        upload,
+        reference,
+        floor,
+        threads,
+        plan.warmup,
+        plan.runs,
+        plan.ready_timeout_s,
+        flip=flip,
     )
 
 

@@ -178,6 +178,16 @@ def test_http_path_runs_a_real_server(models: dict[str, Path]) -> None:
     assert result.overhead_s == pytest.approx(result.timing.median_s - float(np.median(local_s)))
 
 
+def test_http_path_serves_the_single_pass_model_against_its_own_floor(models: dict[str, Path]) -> None:
+    floor = bench.Floor(1.0, NET_SIZE, 128, {"fp32": {2: 1.0}}, {"fp32": {2: (1.0,)}})
+    result = bench.run_http(
+        "http", models["noflip"], KITTI_LEFT.read_bytes(), None, floor, 2, 1, 2, 120.0, flip=False
+    )
+    assert result.status == "ok", result.error
+    assert result.flip is False and result.model == str(models["noflip"])
+    assert result.floor_s == floor.seconds(False, 2) and floor.seconds(False, 2) < floor.seconds(True, 2)
+
+
 def test_bad_arguments_exit_2_with_one_line(capsys) -> None:
     with pytest.raises(SystemExit) as exc:
         bench.main(["--configs", "cpu-fp64"])
