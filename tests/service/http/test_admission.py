@@ -27,11 +27,12 @@ from service.settings import Settings
 from tests.service.conftest import NET_SIZE
 from tests.service.live import live_app, model_settings, png_bytes, wait_for
 
-#: The sleep added to each inference, s, and the timeout: one queued run behind the running one fits (2 s), a
-#: second would not (3 s). The timeout sits half a run from both, so a run may be 0.25 s slower than expected
-#: (a loaded machine) without turning an admitted request into a 504.
-SLOW_RUN_S = 1.0
-TIMEOUT_S = 2.5
+#: The sleep added to each inference, s, and the timeout: one queued run behind the running one fits (4 s), a
+#: second would not (6 s). The timeout sits half a run from both, so a run may be 0.5 s slower than expected
+#: (a loaded machine: with 1 s runs and 0.25 s of slack, two test suites sharing 2 cores got a 504) without
+#: turning an admitted request into a 504.
+SLOW_RUN_S = 2.0
+TIMEOUT_S = 5.0
 
 
 def slow_loader(settings: Settings) -> DepthSession:
