@@ -25,10 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from export.graph_index import GraphIndex, drop_unread, forget_value_info
+from export.graph_index import VIEW_OPS, GraphIndex, drop_unread, forget_value_info, is_float_view
 
-#: What may stand between B's sum and the `Sub` (the sampler's reshapes back to NCHW and its cast to float).
-_VIEWS = ("Reshape", "Transpose", "Cast")
 #: The fp32 producers a B may have: a warp's sum of corners, or one dequantized tensor.
 _SUMS = ("Add", "DequantizeLinear")
 
@@ -46,33 +44,18 @@ class _Difference:
     b_sum: str
 
 
-def _zero_point_0(index: GraphIndex, node: Any) -> bool:
-    """Whether `node` (a QuantizeLinear or DequantizeLinear) has a scalar constant scale and zero point 0."""
-    scale = index.constant(node.input[1])
-    zero = index.constant(node.input[2]) if len(node.input) > 2 else None
-    return scale is not None and scale.size == 1 and zero is not None and zero.size == 1 and not zero.any()
-
-
-def _only_reader(index: GraphIndex, name: str) -> Any | None:
-    """The one node that reads tensor `name`, or None (several, none, or a graph output)."""
-    readers = index.consumers.get(name, [])
-    return readers[0] if len(readers) == 1 and name not in index.outputs else None
-
-
 def _views_from_sum(index: GraphIndex, name: str) -> tuple[tuple[Any, ...], str] | None:
-    """The views (`_VIEWS`, casts to float only) from a `_SUMS` output to tensor `name`, first to last, and that
+    """The views (`VIEW_OPS`, casts to float only) from a `_SUMS` output to tensor `name`, first to last, and that
     output; None where something else stands between, or a view has another reader."""
     views: list[Any] = []
     node = index.producers.get(name)
-    while node is not None and node.op_type in _VIEWS:
-        if _only_reader(index, node.output[0]) is None:
-            return None
-        if node.op_type == "Cast" and [a.i for a in node.attribute if a.name == "to"] != [1]:  # FLOAT
+    while node is not None and node.op_type in VIEW_OPS:
+        if not is_float_view(node) or index.only_reader(node.output[0]) is None:
             return None
         views.insert(0, node)
         name = node.input[0]
         node = index.producers.get(name)
-    if node is None or node.op_type not in _SUMS or _only_reader(index, name) is None:
+    if node is None or node.op_type not in _SUMS or index.only_reader(name) is None:
         return None
     return tuple(views), name
 
@@ -80,15 +63,15 @@ def _views_from_sum(index: GraphIndex, name: str) -> tuple[tuple[Any, ...], str]
 def _difference(index: GraphIndex, quantize: Any) -> _Difference | None:
     """The |A - B| that `quantize` quantizes (module docstring), or None."""
     abs_node = index.producers.get(quantize.input[0])
-    if abs_node is None or abs_node.op_type != "Abs" or _only_reader(index, abs_node.output[0]) is None:
+    if abs_node is None or abs_node.op_type != "Abs" or index.only_reader(abs_node.output[0]) is None:
         return None
     sub = index.producers.get(abs_node.input[0])
-    if sub is None or sub.op_type != "Sub" or _only_reader(index, sub.output[0]) is None:
+    if sub is None or sub.op_type != "Sub" or index.only_reader(sub.output[0]) is None:
         return None
     dequantize_a = index.producers.get(sub.input[0])
     if dequantize_a is None or dequantize_a.op_type != "DequantizeLinear":
         return None
-    if not (_zero_point_0(index, dequantize_a) and _zero_point_0(index, quantize)):
+    if not (index.has_zero_grid(dequantize_a) and index.has_zero_grid(quantize)):
         return None
     found = _views_from_sum(index, sub.input[1])
     if found is None:
@@ -146,9 +129,9 @@ def _rewrite(graph: Any, index: GraphIndex, difference: _Difference) -> None:
     a, b = difference.dequantize_a.input[0], _quantize_b(graph, difference)
     out = (difference.quantize.input[1], difference.quantize.input[2])
     base = difference.abs.output[0]
-    nodes = _relu_of_difference(a, b, (scale, negated, zero), out, f"{base}_a_minus_b")
-    nodes += _relu_of_difference(b, a, (scale, negated, zero), out, f"{base}_b_minus_a")
-    parts = [nodes[3].output[0], nodes[7].output[0]]
+    parts = [f"{base}_a_minus_b", f"{base}_b_minus_a"]
+    nodes = _relu_of_difference(a, b, (scale, negated, zero), out, parts[0])
+    nodes += _relu_of_difference(b, a, (scale, negated, zero), out, parts[1])
     nodes += [
         helper.make_node("DequantizeLinear", [part, *out], [f"{part}_dq"], name=f"{part}_dq")
         for part in parts

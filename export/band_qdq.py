@@ -58,7 +58,7 @@ def _chain(index: GraphIndex, quantize: Any) -> _Chain | None:
     divide, divisor = None, 1.0
     name = quantize.input[0]
     node = index.producers.get(name)
-    while node is not None and len(index.consumers.get(name, [])) == 1 and name not in index.outputs:
+    while node is not None and index.only_reader(name) is not None:
         if node.op_type == "Div" and divide is None:
             step = _power_of_two(index.constant(node.input[1]))
             if step is None:

@@ -15,6 +15,9 @@ import numpy as np
 
 #: The exporter's opset for the constant subgraphs (every export is opset 17..20; these ops are the same there).
 _ONNX_OPSET = 17
+#: The views of a warp's fp32 result (`model.layers._sample_horizontal`): to and from channels-last pixel rows,
+#: and its cast back to the input's dtype (`is_float_view`).
+VIEW_OPS = ("Reshape", "Transpose", "Cast")
 
 
 @dataclass
@@ -35,6 +38,19 @@ class GraphIndex:
             for name in node.input:
                 self.consumers.setdefault(name, []).append(node)
         self.outputs = {value.name for value in self.graph.output}
+
+    def only_reader(self, name: str) -> Any | None:
+        """The one node that reads tensor `name`, or None (several readers, none, or a graph output)."""
+        readers = self.consumers.get(name, [])
+        return readers[0] if len(readers) == 1 and name not in self.outputs else None
+
+    def has_zero_grid(self, node: Any) -> bool:
+        """Whether `node` (a QuantizeLinear or DequantizeLinear) has a constant scalar scale and zero point 0."""
+        scale = self.constant(node.input[1])
+        zero = self.constant(node.input[2]) if len(node.input) > 2 else None
+        return (
+            scale is not None and scale.size == 1 and zero is not None and zero.size == 1 and not zero.any()
+        )
 
     def constant(self, name: str) -> np.ndarray | None:
         """The value of tensor `name` if the file fixes it (an initializer, or computed from constants only: the
@@ -71,6 +87,13 @@ class GraphIndex:
         model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", _ONNX_OPSET)])
         values: Any = ReferenceEvaluator(model).run(None, {})  # a list of arrays (its stub says otherwise)
         return np.asarray(values[0])
+
+
+def is_float_view(node: Any) -> bool:
+    """Whether `node` is one of `VIEW_OPS`, a `Cast` only to float32 (the type of the warps' sums)."""
+    if node.op_type not in VIEW_OPS:
+        return False
+    return node.op_type != "Cast" or [a.i for a in node.attribute if a.name == "to"] == [1]  # FLOAT
 
 
 def drop_unread(graph: Any, op_types: tuple[str, ...]) -> None:

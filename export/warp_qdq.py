@@ -25,11 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from export.graph_index import GraphIndex, drop_unread, forget_value_info
-
-#: What may stand between the sum of two corners and the `Gather` of its rows: the view changes of
-#: `_sample_horizontal` (to and from channels-last pixel rows, and its cast back to the input's dtype).
-_VIEW_OPS = ("Reshape", "Transpose", "Cast")
+from export.graph_index import GraphIndex, drop_unread, forget_value_info, is_float_view
 
 
 @dataclass(frozen=True)
@@ -63,24 +59,15 @@ def _pixel_weight(g: _Graph, name: str) -> str | None:
 
 def _zero_grid(g: _Graph, dequantize: Any) -> _Grid | None:
     """The grid of a `DequantizeLinear` with a scalar scale and a zero point of 0, or None."""
-    scale = g.index.constant(dequantize.input[1])
-    zero = g.index.constant(dequantize.input[2]) if len(dequantize.input) > 2 else None
-    if scale is None or scale.size != 1 or zero is None or zero.size != 1 or int(zero.reshape(())) != 0:
+    if not g.index.has_zero_grid(dequantize):
         return None
     return _Grid(scale=str(dequantize.input[1]), zero_point=str(dequantize.input[2]))
 
 
-def _is_view(node: Any) -> bool:
-    """Whether `node` is one of `_VIEW_OPS`, a `Cast` only to float32 (the type of the warps' sums)."""
-    if node.op_type not in _VIEW_OPS:
-        return False
-    return node.op_type != "Cast" or [a.i for a in node.attribute if a.name == "to"] == [1]  # FLOAT
-
-
 def _table_grid(g: _Graph, name: str) -> _Grid | None:
-    """The grid of the sum of corners that `name` views (through `_VIEW_OPS`), or None."""
+    """The grid of the sum of corners that `name` views (between them: `is_float_view` nodes only), or None."""
     node = g.index.producers.get(name)
-    while name not in g.grids and node is not None and _is_view(node):
+    while name not in g.grids and node is not None and is_float_view(node):
         name = node.input[0]
         node = g.index.producers.get(name)
     return g.grids.get(name)
