@@ -2,11 +2,13 @@
 KITTI frame: decoding the upload and encoding the 16-bit PNG answer, per encoder.
 
 Rows (each the median of `--runs` runs after one untimed run, all interleaved round by round):
-- `decode`: `service.maps.codec.decode_image` of the PNG upload (Pillow);
+- `decode`: `service.maps.codec.decode_image` of the upload as served (libspng for a plain RGB PNG);
+- `decode pillow`: Pillow's decode of the same bytes to RGB (the fallback without `pyspng`, and the baseline
+  of the decode rows);
 - `png16 isal`: `service.maps.codec.encode_png16` as served (scale to x256 uint16, Sub filter, ISA-L level 1);
 - `png16 zlib`: the same writer with the standard library's zlib at level 1 (the fallback without `isal`);
 - `pillow png`: Pillow's own 16-bit PNG encoder at compress_level 1 on the same uint16 map (the baseline of
-  the ratio column: it tries every row filter).
+  the encode rows: it tries every row filter).
 
 The map is the model's real disparity of the frame (`--model`, run once on the CPU EP): compression time and
 size depend on the map's smoothness, so a synthetic map would mislead.
@@ -29,6 +31,18 @@ from model.cli_common import CliError, OneLineArgumentParser
 
 PROG = "benchmarks.codec"
 BASELINE = "pillow png"
+DECODE_BASELINE = "decode pillow"
+
+
+def baseline_of(row: str) -> str:
+    """The row a step's ratio is taken against: Pillow's decoder for a decode, its encoder for an encode."""
+    return DECODE_BASELINE if row.startswith("decode") else BASELINE
+
+
+def _pillow_rgb(upload: bytes) -> np.ndarray:
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(upload)).convert("RGB"))
 
 
 def _pillow_png16(values: np.ndarray) -> bytes:
@@ -47,6 +61,7 @@ def steps(upload: bytes, disp_px: np.ndarray) -> dict[str, Callable[[], bytes | 
     scaled = np.rint(np.clip(disp_px * PNG_SCALE, 0, 65535)).astype(np.uint16)
     return {
         "decode": lambda: decode_image(upload, max_pixels=100_000_000),
+        DECODE_BASELINE: lambda: _pillow_rgb(upload),
         "png16 isal": lambda: encode_png16(disp_px),
         "png16 zlib": lambda: png16_bytes(scaled, compress=zlib.compress),
         BASELINE: lambda: _pillow_png16(scaled),
@@ -66,11 +81,11 @@ def measure(work: Mapping[str, Callable[[], bytes | np.ndarray]], runs: int) -> 
 
 
 def format_table(figures: Mapping[str, tuple[float, int]], runs: int) -> str:
-    baseline = figures[BASELINE][0]
-    lines = [f"{'step':12s} {'median ms':>10s} {'bytes':>9s} {'vs ' + BASELINE:>14s}   ({runs} runs each)"]
+    lines = [f"{'step':13s} {'median ms':>10s} {'bytes':>9s} {'ratio':>7s}  baseline   ({runs} runs each)"]
     for name, (seconds, size) in figures.items():
         shown = f"{size:9d}" if size else f"{'-':>9s}"
-        lines.append(f"{name:12s} {seconds * 1e3:10.2f} {shown} {seconds / baseline:13.2f}x")
+        ratio = seconds / figures[baseline_of(name)][0]
+        lines.append(f"{name:13s} {seconds * 1e3:10.2f} {shown} {ratio:6.2f}x  {baseline_of(name)}")
     return "\n".join(lines)
 
 

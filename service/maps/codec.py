@@ -26,6 +26,7 @@ from service.errors import (
 )
 from service.maps.exif import FocalTags, read_focal_tags
 from service.maps.png16 import png16_bytes
+from service.maps.png_rgb import decode_plain_png
 from service.maps.pointcloud import max_ply_bytes
 from service.maps.quantity import Quantity
 
@@ -89,8 +90,13 @@ def decode_image_and_tags(
     data: bytes, *, max_pixels: int, min_side_px: int = MIN_SIDE_PX
 ) -> tuple[np.ndarray, FocalTags]:
     """`decode_image`'s RGB array, and the lens tags of the file's EXIF (`service.maps.exif`), read before the
-    orientation is applied (applying it drops the orientation tag). The same checks and errors."""
+    orientation is applied (applying it drops the orientation tag). The same checks and errors.
+
+    A plain 8-bit RGB(A) PNG is decoded by libspng (`service.maps.png_rgb`: the same pixels, faster), any
+    other image by Pillow."""
     with _open_checked(data, max_pixels, min_side_px) as image:
+        if image.format == "PNG" and (rgb := decode_plain_png(data)) is not None:
+            return rgb, FocalTags()  # no chunk that could hold EXIF: no tags, no orientation
         try:
             image.load()
             tags = read_focal_tags(image)  # after load: a PNG may keep its eXIf chunk after the pixels

@@ -1,0 +1,141 @@
+"""The fast decoders of plain 8-bit RGB(A) PNG uploads, with Pillow's pixels bit for bit.
+
+Why: the upload's decode is the largest step of a request outside the model (`python -m benchmarks.codec`,
+docs/benchmarks.md). Two paths, tried in this order:
+
+- rows filtered None, Sub or Up only (KITTI's frames and every PNG OpenCV writes use Sub throughout): ISA-L's
+  inflate (`service.maps.png16`'s deflate module: zlib without the `isal` wheel) and the filters undone in numpy;
+- any other such PNG (Average or Paeth rows, as Pillow and libpng's adaptive filtering write): libspng, the
+  `pyspng` wheel, where it is installed.
+
+A PNG is plain when its answer is Pillow's, bit for bit:
+
+- 8-bit truecolour (colour type 2) or truecolour with alpha (6, the alpha dropped as Pillow's RGB conversion
+  drops it), not interlaced;
+- no chunk that could carry EXIF or XMP (an orientation or lens tags Pillow would read) or that Pillow reads
+  otherwise: every chunk is one of `PLAIN_CHUNKS`;
+- every chunk's CRC right. pyspng checks neither them nor the deflate stream's Adler-32, so without this a
+  flipped byte in the pixel data would decode to wrong pixels instead of failing.
+
+Anything else is None, and the caller decodes with Pillow, which gives the error a broken file deserves.
+"""
+
+from __future__ import annotations
+
+import importlib
+import struct
+import types
+import zlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.maps.png16 import PNG_SIGNATURE, deflate
+
+
+def _import_spng() -> types.ModuleType | None:
+    try:
+        return importlib.import_module("pyspng")
+    except ImportError:  # no pyspng wheel for this platform: Pillow decodes what numpy does not
+        return None
+
+
+spng = _import_spng()
+
+#: Chunks whose presence leaves Pillow's RGB pixels and EXIF alone: the critical ones and the colour, gamma,
+#: background, size and time hints (Pillow applies none of them to the pixels). Text (tEXt/zTXt/iTXt: EXIF
+#: as a "Raw profile", XMP), eXIf and animation chunks are not here.
+PLAIN_CHUNKS = frozenset(
+    b"IHDR PLTE IDAT IEND tRNS gAMA cHRM sRGB iCCP sBIT bKGD pHYs hIST sPLT tIME".split()
+)
+_CHANNELS = {2: 3, 6: 4}  # IHDR colour type -> samples per pixel: RGB, RGBA
+_FILTER_SUB, _FILTER_UP = 1, 2  # PNG row filters; 0 is None, 3 Average, 4 Paeth
+_CHUNK_HEAD = struct.Struct(">I4s")
+_IHDR = struct.Struct(">IIBBBBB")  # width, height, bit depth, colour type, compression, filter, interlace
+_IHDR_START = len(PNG_SIGNATURE) + _CHUNK_HEAD.size
+_CRC_BYTES = 4
+
+
+@dataclass(frozen=True)
+class _PlainPng:
+    """What the header and the chunk walk found: the image's size and its pixel data, still deflated."""
+
+    height: int
+    width: int
+    channels: int
+    idat: list[memoryview]
+
+
+def decode_plain_png(data: bytes) -> np.ndarray | None:
+    """(H, W, 3) uint8 RGB of a plain 8-bit RGB(A) PNG (module docstring), or None: not such a PNG, a chunk
+    outside `PLAIN_CHUNKS`, a CRC error, a broken stream, or Average/Paeth rows without pyspng. Never raises."""
+    png = _read_plain(data)
+    if png is None:
+        return None
+    rgb = _decode_simple_filters(png)
+    if rgb is None and spng is not None:
+        try:
+            rgb = spng.load(data, format="RGB")
+        except RuntimeError:  # pyspng's one error type: a broken stream (Pillow then says which)
+            return None
+    return None if rgb is None else np.ascontiguousarray(rgb)
+
+
+def _read_plain(data: bytes) -> _PlainPng | None:
+    """The header's size and the IDAT payloads, if the IHDR says 8-bit RGB or RGBA, standard compression and
+    filtering, not interlaced, and every chunk up to IEND is in `PLAIN_CHUNKS`, fits and has the CRC it claims."""
+    if not data.startswith(PNG_SIGNATURE) or len(data) < _IHDR_START + _IHDR.size:
+        return None
+    width, height, depth, colour, compression, filtering, interlace = _IHDR.unpack_from(data, _IHDR_START)
+    if depth != 8 or colour not in _CHANNELS or compression or filtering or interlace:
+        return None
+    view, idat = memoryview(data), list[memoryview]()
+    offset = len(PNG_SIGNATURE)
+    while offset + _CHUNK_HEAD.size <= len(data):
+        length, kind = _CHUNK_HEAD.unpack_from(data, offset)
+        start, end = offset + _CHUNK_HEAD.size, offset + _CHUNK_HEAD.size + length
+        if kind not in PLAIN_CHUNKS or end + _CRC_BYTES > len(data):
+            return None
+        if zlib.crc32(view[offset + 4 : end]) != struct.unpack_from(">I", data, end)[0]:  # type and payload
+            return None
+        if kind == b"IEND":
+            return _PlainPng(height, width, _CHANNELS[colour], idat)
+        if kind == b"IDAT":
+            idat.append(view[start:end])
+        offset = end + _CRC_BYTES
+    return None
+
+
+def _decode_simple_filters(png: _PlainPng) -> np.ndarray | None:
+    """(H, W, 3) RGB, or None where a row is filtered Average or Paeth (sequential along the row: no numpy
+    form) or the stream is broken or of the wrong length. The inflate stops one byte past the expected size, so
+    a stream that would inflate to more is refused without inflating it."""
+    row_bytes = 1 + png.channels * png.width
+    expected = png.height * row_bytes
+    try:
+        raw = deflate.decompressobj().decompress(b"".join(png.idat), expected + 1)
+    except deflate.error:
+        return None
+    if len(raw) != expected:
+        return None
+    rows = np.frombuffer(raw, np.uint8).reshape(png.height, row_bytes)
+    filters = rows[:, 0]
+    if int(filters.max()) > _FILTER_UP:
+        return None
+    pixels = rows[:, 1:].reshape(png.height, png.width, png.channels)  # (H, W, C)
+    return _unfilter(pixels, filters)[..., :3]
+
+
+def _unfilter(pixels: np.ndarray, filters: np.ndarray) -> np.ndarray:
+    """(H, W, C) uint8 filtered samples and their (H,) filters (None, Sub or Up) -> the samples. uint8 sums
+    wrap modulo 256, as the PNG filter arithmetic does: Sub is a running sum along the row, Up adds the row
+    above once it is final (so the Up rows go last, top to bottom)."""
+    sub = filters == _FILTER_SUB
+    if sub.all():
+        return np.cumsum(pixels, axis=1, dtype=np.uint8)
+    out = pixels.copy()
+    out[sub] = np.cumsum(pixels[sub], axis=1, dtype=np.uint8)
+    for row in np.flatnonzero(filters == _FILTER_UP):
+        if row:  # the first row's "row above" is zeros
+            out[row] += out[row - 1]
+    return out
