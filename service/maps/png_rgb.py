@@ -50,6 +50,9 @@ PLAIN_CHUNKS = frozenset(
 )
 _CHANNELS = {2: 3, 6: 4}  # IHDR colour type -> samples per pixel: RGB, RGBA
 _FILTER_SUB, _FILTER_UP = 1, 2  # PNG row filters; 0 is None, 3 Average, 4 Paeth
+#: Rows inflated first to look at their filters: an adaptively filtered PNG has Average or Paeth rows from its
+#: second row on, so it goes to libspng after a few rows' inflate rather than the whole image's.
+_PROBE_ROWS = 8
 _CHUNK_HEAD = struct.Struct(">I4s")
 _IHDR = struct.Struct(">IIBBBBB")  # width, height, bit depth, colour type, compression, filter, interlace
 _IHDR_START = len(PNG_SIGNATURE) + _CHUNK_HEAD.size
@@ -109,11 +112,15 @@ def _read_plain(data: bytes) -> _PlainPng | None:
 def _decode_simple_filters(png: _PlainPng) -> np.ndarray | None:
     """(H, W, 3) RGB, or None where a row is filtered Average or Paeth (sequential along the row: no numpy
     form) or the stream is broken or of the wrong length. The inflate stops one byte past the expected size, so
-    a stream that would inflate to more is refused without inflating it."""
+    a stream that would inflate to more is refused without inflating it; it starts with `_PROBE_ROWS` rows."""
     row_bytes = 1 + png.channels * png.width
     expected = png.height * row_bytes
+    inflater = deflate.decompressobj()
     try:
-        raw = deflate.decompressobj().decompress(b"".join(png.idat), expected + 1)
+        head = inflater.decompress(b"".join(png.idat), min(_PROBE_ROWS, png.height) * row_bytes)
+        if max(head[::row_bytes], default=0) > _FILTER_UP:  # adaptive filtering: Paeth from row 1 on
+            return None
+        raw = head + inflater.decompress(inflater.unconsumed_tail, expected + 1 - len(head))
     except deflate.error:
         return None
     if len(raw) != expected:

@@ -85,12 +85,19 @@ def test_a_chunk_past_the_end_of_the_file_is_refused() -> None:
 
 def _png(pixels: np.ndarray, filters: list[int], extra: bytes = b"") -> bytes:
     """(H, W, C) uint8 -> an 8-bit RGB (C=3) or RGBA (C=4) PNG with the given row filters (0 None, 1 Sub, 2
-    Up), its pixel data deflated by zlib; `extra` bytes after the last row, inside the stream."""
+    Up, 4 Paeth; uint8 differences, modulo 256), its pixel data deflated by zlib; `extra` bytes after the last
+    row, inside the stream."""
     height, width, channels = pixels.shape
     samples = pixels.reshape(height, width * channels)
     above = np.vstack([np.zeros_like(samples[:1]), samples[:-1]])
     left = np.hstack([np.zeros_like(samples[:, :channels]), samples[:, :-channels]])
-    filtered = {0: samples, 1: samples - left, 2: samples - above}  # uint8: modulo 256
+    upper_left = np.hstack([np.zeros_like(above[:, :channels]), above[:, :-channels]])
+    filtered = {
+        0: samples,
+        1: samples - left,
+        2: samples - above,
+        4: samples - _paeth(left, above, upper_left),
+    }
     raw = b"".join(bytes([kind]) + filtered[kind][row].tobytes() for row, kind in enumerate(filters))
     header = struct.pack(">IIBBBBB", width, height, 8, {3: 2, 4: 6}[channels], 0, 0, 0)
     return (
@@ -99,6 +106,14 @@ def _png(pixels: np.ndarray, filters: list[int], extra: bytes = b"") -> bytes:
         + _chunk(b"IDAT", zlib.compress(raw + extra))
         + _chunk(b"IEND", b"")
     )
+
+
+def _paeth(left: np.ndarray, above: np.ndarray, upper_left: np.ndarray) -> np.ndarray:
+    """The PNG spec's Paeth predictor of every sample from its original neighbours."""
+    a, b, c = (x.astype(np.int16) for x in (left, above, upper_left))
+    p = a + b - c
+    pa, pb, pc = np.abs(p - a), np.abs(p - b), np.abs(p - c)
+    return np.where((pa <= pb) & (pa <= pc), a, np.where(pb <= pc, b, c)).astype(np.uint8)
 
 
 def _chunk(kind: bytes, payload: bytes) -> bytes:
@@ -114,6 +129,19 @@ def test_rows_filtered_none_sub_and_up_are_undone_in_numpy(
     data = _png(pixels, [2, 1, 2, 2, 0, 1, 1, 2, 0])  # Up first (above it: zeros), Up after Up, after Sub
     np.testing.assert_array_equal(_pillow_rgb(data), pixels[..., :3])  # the writer above is right
     np.testing.assert_array_equal(decode_plain_png(data), pixels[..., :3])
+
+
+@pytest.mark.parametrize("paeth_row", [1, 12])
+def test_a_paeth_row_goes_to_libspng(paeth_row: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Row 1 is found by the first rows' probe, row 12 only once the whole stream is inflated."""
+    pixels = np.random.default_rng(paeth_row).integers(0, 256, (16, 23, 3), dtype=np.uint8)
+    filters = [1] * 16
+    filters[paeth_row] = 4
+    data = _png(pixels, filters)
+    np.testing.assert_array_equal(_pillow_rgb(data), pixels)
+    np.testing.assert_array_equal(decode_plain_png(data), pixels)  # by libspng
+    monkeypatch.setattr(png_rgb, "spng", None)
+    assert decode_plain_png(data) is None
 
 
 def test_a_stream_longer_than_its_rows_is_not_decoded_in_numpy(monkeypatch: pytest.MonkeyPatch) -> None:
