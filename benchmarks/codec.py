@@ -2,9 +2,10 @@
 KITTI frame: decoding the upload and encoding the 16-bit PNG answer, per encoder.
 
 Rows (each the median of `--runs` runs after one untimed run, all interleaved round by round):
-- `decode`: `service.maps.codec.decode_image` of the upload as served (libspng for a plain RGB PNG);
-- `decode pillow`: Pillow's decode of the same bytes to RGB (the fallback without `pyspng`, and the baseline
-  of the decode rows);
+- `decode`: `service.maps.codec.decode_image` of the upload as served (`service.maps.png_rgb` for a plain
+  8-bit RGB PNG: ISA-L and numpy, or libspng);
+- `decode pillow`: Pillow's decode of the same bytes to RGB (what every other upload gets, and the baseline of
+  the decode rows);
 - `png16 isal`: `service.maps.codec.encode_png16` as served (scale to x256 uint16, Sub filter, ISA-L level 1);
 - `png16 zlib`: the same writer with the standard library's zlib at level 1 (the fallback without `isal`);
 - `pillow png`: Pillow's own 16-bit PNG encoder at compress_level 1 on the same uint16 map (the baseline of

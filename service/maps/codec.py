@@ -92,8 +92,8 @@ def decode_image_and_tags(
     """`decode_image`'s RGB array, and the lens tags of the file's EXIF (`service.maps.exif`), read before the
     orientation is applied (applying it drops the orientation tag). The same checks and errors.
 
-    A plain 8-bit RGB(A) PNG is decoded by libspng (`service.maps.png_rgb`: the same pixels, faster), any
-    other image by Pillow."""
+    A plain 8-bit RGB(A) PNG is decoded by `service.maps.png_rgb` (ISA-L and numpy, or libspng: the same
+    pixels, faster), any other image by Pillow."""
     with _open_checked(data, max_pixels, min_side_px) as image:
         if image.format == "PNG" and (rgb := decode_plain_png(data)) is not None:
             return rgb, FocalTags()  # no chunk that could hold EXIF: no tags, no orientation

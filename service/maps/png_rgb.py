@@ -56,7 +56,7 @@ _PROBE_ROWS = 8
 _CHUNK_HEAD = struct.Struct(">I4s")
 _IHDR = struct.Struct(">IIBBBBB")  # width, height, bit depth, colour type, compression, filter, interlace
 _IHDR_START = len(PNG_SIGNATURE) + _CHUNK_HEAD.size
-_CRC_BYTES = 4
+_CRC = struct.Struct(">I")  # of the chunk type and payload
 
 
 @dataclass(frozen=True)
@@ -92,20 +92,22 @@ def _read_plain(data: bytes) -> _PlainPng | None:
     width, height, depth, colour, compression, filtering, interlace = _IHDR.unpack_from(data, _IHDR_START)
     if depth != 8 or colour not in _CHANNELS or compression or filtering or interlace:
         return None
-    view, idat = memoryview(data), list[memoryview]()
+    view = memoryview(data)
+    idat: list[memoryview] = []
     offset = len(PNG_SIGNATURE)
     while offset + _CHUNK_HEAD.size <= len(data):
         length, kind = _CHUNK_HEAD.unpack_from(data, offset)
-        start, end = offset + _CHUNK_HEAD.size, offset + _CHUNK_HEAD.size + length
-        if kind not in PLAIN_CHUNKS or end + _CRC_BYTES > len(data):
+        start = offset + _CHUNK_HEAD.size
+        end = start + length
+        if kind not in PLAIN_CHUNKS or end + _CRC.size > len(data):
             return None
-        if zlib.crc32(view[offset + 4 : end]) != struct.unpack_from(">I", data, end)[0]:  # type and payload
+        if zlib.crc32(view[offset + 4 : end]) != _CRC.unpack_from(data, end)[0]:
             return None
         if kind == b"IEND":
             return _PlainPng(height, width, _CHANNELS[colour], idat)
         if kind == b"IDAT":
             idat.append(view[start:end])
-        offset = end + _CRC_BYTES
+        offset = end + _CRC.size
     return None
 
 

@@ -15,10 +15,9 @@ from PIL import Image, PngImagePlugin
 from service.errors import CorruptImageError
 from service.maps import png_rgb
 from service.maps.codec import decode_image
-from service.maps.png16 import PNG_SIGNATURE
 from service.maps.png_rgb import decode_plain_png
 from tests.conftest import KITTI_LEFT
-from tests.service.conftest import Variant
+from tests.service.conftest import PNG_SIGNATURE, Variant, png_chunk
 
 MAX_PIXELS = 40_000_000
 
@@ -102,9 +101,9 @@ def _png(pixels: np.ndarray, filters: list[int], extra: bytes = b"") -> bytes:
     header = struct.pack(">IIBBBBB", width, height, 8, {3: 2, 4: 6}[channels], 0, 0, 0)
     return (
         PNG_SIGNATURE
-        + _chunk(b"IHDR", header)
-        + _chunk(b"IDAT", zlib.compress(raw + extra))
-        + _chunk(b"IEND", b"")
+        + png_chunk(b"IHDR", header)
+        + png_chunk(b"IDAT", zlib.compress(raw + extra))
+        + png_chunk(b"IEND", b"")
     )
 
 
@@ -114,10 +113,6 @@ def _paeth(left: np.ndarray, above: np.ndarray, upper_left: np.ndarray) -> np.nd
     p = a + b - c
     pa, pb, pc = np.abs(p - a), np.abs(p - b), np.abs(p - c)
     return np.where((pa <= pb) & (pa <= pc), a, np.where(pb <= pc, b, c)).astype(np.uint8)
-
-
-def _chunk(kind: bytes, payload: bytes) -> bytes:
-    return struct.pack(">I", len(payload)) + kind + payload + struct.pack(">I", zlib.crc32(kind + payload))
 
 
 @pytest.mark.parametrize("channels", [3, 4])
