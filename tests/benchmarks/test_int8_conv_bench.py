@@ -33,3 +33,24 @@ def test_a_size_below_one_is_one_line(capsys: pytest.CaptureFixture[str]) -> Non
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "must be at least 1" in err
+
+
+def test_chosen_counts_are_timed_against_the_chosen_baseline(capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["--height", "8", "--width", "16", "--out-channels", "8", "--runs", "2"]
+    assert bench.main([*argv, "--channels", "41,48", "--baseline", "41"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[1].split()[-1] == "41"
+    rows = {int(line.split()[0]): line.split() for line in lines[2:]}
+    assert list(rows) == [41, 48] and rows[41][2] == "1.00x"
+
+
+@pytest.mark.parametrize(
+    ("extra", "reason"),
+    [(["--channels", "4,x"], "--channels"), (["--baseline", "5"], "--baseline 5 is not one of --channels")],
+)
+def test_bad_counts_are_one_line(capsys: pytest.CaptureFixture[str], extra: list[str], reason: str) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        bench.main(extra)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and reason in err

@@ -1,6 +1,8 @@
 """`export.band_qdq`: in a QDQ graph of a correlation between two ReLU layers followed by a convolution, the
 quantization of the correlation moves to its scores, its band is cut out as uint8 and its division is folded into
-the scale; the graph gives the same output bit for bit; a divisor that is not a power of two is left alone."""
+the scale, and the band is widened to 16 channels for the convolution (zero weights for the added ones, not for a
+grouped convolution); the graph gives the same output bit for bit; a divisor that is not a power of two is left
+alone."""
 
 from __future__ import annotations
 
@@ -13,7 +15,7 @@ import pytest
 import torch
 from onnx import numpy_helper
 
-from export.band_qdq import quantize_scores
+from export.band_qdq import BAND_CHANNEL_MULTIPLE, quantize_scores
 from model.layers import correlation_1d
 from tests.export.qdq_graphs import quantized_module
 
@@ -45,6 +47,16 @@ class TwiceCorrelated(Correlated):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         a, b = torch.relu(self.a(x)), torch.relu(self.b(x))
         return self.after(correlation_1d(a, b, MAX_DISP)) + self.back(correlation_1d(b, a, MAX_DISP))
+
+
+class GroupedAfter(Correlated):
+    """`Correlated` with a grouped (per-channel) convolution after the correlation: not one to widen."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.after = torch.nn.Conv2d(
+            2 * MAX_DISP + 1, 2 * MAX_DISP + 1, 3, padding=1, groups=2 * MAX_DISP + 1
+        )
 
 
 def _input(seed: int) -> dict[str, np.ndarray]:
@@ -124,3 +136,42 @@ def test_a_divisor_that_is_not_a_power_of_two_is_left_alone(qdq: onnx.ModelProto
     constant = producers[divide.input[1]]
     constant.attribute[0].t.CopyFrom(numpy_helper.from_array(np.array(6.0, dtype=np.float32)))
     assert _moved(other)[1] == 0
+
+
+def _band_weights(model: onnx.ModelProto) -> list[np.ndarray]:
+    """The int8 weights of the convolutions that read a correlation (a band cut out of a MatMul's scores)."""
+    moves = ("Transpose", "Reshape", "Slice", "Pad")
+    graph = model.graph
+    producers = {out: node for node in graph.node for out in node.output}
+    initializers = {tensor.name: numpy_helper.to_array(tensor) for tensor in graph.initializer}
+
+    def from_band(name: str) -> bool:
+        node = producers.get(name)
+        while node is not None and node.op_type in ("DequantizeLinear", "QuantizeLinear", "Div", *moves):
+            node = producers.get(node.input[0])
+        return node is not None and node.op_type == "MatMul"
+
+    return [
+        initializers[producers[node.input[1]].input[0]]
+        for node in graph.node
+        if node.op_type == "Conv" and from_band(node.input[0])
+    ]
+
+
+def test_the_band_is_widened_for_its_convolution_with_zero_weights(qdq: onnx.ModelProto) -> None:
+    (before,) = _band_weights(qdq)
+    (after,) = _band_weights(_moved(qdq)[0])
+    assert before.shape[1] == 2 * MAX_DISP + 1 and after.shape[1] == BAND_CHANNEL_MULTIPLE
+    np.testing.assert_array_equal(after[:, : before.shape[1]], before)
+    assert before.any() and not after[:, before.shape[1] :].any()
+
+
+def test_a_grouped_convolution_is_moved_but_not_widened(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    feeds = [_input(seed) for seed in range(4)]
+    grouped = quantized_module(GroupedAfter(), feeds, tmp_path, ["Conv", "Relu", "Transpose", "Reshape"])
+    moved, count = _moved(grouped)
+    assert count == 1
+    assert [w.shape for w in _band_weights(moved)] == [w.shape for w in _band_weights(grouped)]
+    onnx.checker.check_model(moved, full_check=True)
+    np.testing.assert_array_equal(_run(moved, 5), _run(grouped, 5))
