@@ -119,7 +119,8 @@ def _requantize(graph: Any, quantize: Any, chain: _Chain, scale: np.ndarray) -> 
 
 def _band_slice(index: GraphIndex, chain: _Chain) -> tuple[Any, Any, int] | None:
     """(the `Slice` that cuts the band, the `Reshape` after it, its shift count) of `chain`, or None: a slice
-    from 0 of the last axis of a 5-D tensor, step 1, then a reshape that `widen_band` can give a new width."""
+    from 0 of the last axis of the 5-D rows (B, H, blocks, block, entries), step 1, then a `Reshape` that
+    `widen_band` can give a new width (no `allowzero`)."""
     for move, after in zip(chain.moves, chain.moves[1:], strict=False):
         if move.op_type != "Slice" or len(move.input) < 4 or not all(move.input[1:]):
             continue
@@ -225,8 +226,7 @@ def quantize_scores(graph: Any) -> int:
         if widened:
             forget_value_info(graph, widened)
             index = GraphIndex(graph)
-    drop_unread(
-        graph, _SHAPE_OPS
-    )  # the divisors and the band's old shapes, not left for onnxruntime to warn about
+    # the divisors and the band's old shapes, not left for onnxruntime to warn about
+    drop_unread(graph, _SHAPE_OPS)
     drop_unused_initializers(graph)
     return moved
