@@ -14,7 +14,6 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from export.band_qdq import BAND_CHANNEL_MULTIPLE
 from export.cli import main
 from export.onnx_export import read_rgb
 from export.quantize import ExportError, relative_errors, resolve_backend
@@ -156,7 +155,7 @@ def test_the_correlation_is_read_48_channels_wide_with_zero_weights_for_7(qdq) -
     conv = next(node for node in graph.node if node.name == "/network/refinement/r_conv1_1/Conv")
     weight = numpy_helper.to_array(initializers[producers[conv.input[1]].input[0]])
     # the 41 shifts and 7 more of the scores for the convolution (export.band_qdq.widen_band)
-    assert weight.shape[1] == BAND_CHANNEL_MULTIPLE * 3 and weight[:, :41].any() and not weight[:, 41:].any()
+    assert weight.shape[1] == 48 and weight[:, :41].any() and not weight[:, 41:].any()
 
 
 def test_the_three_warps_dequantize_their_gathered_rows_with_their_weights(qdq) -> None:
