@@ -33,7 +33,7 @@ NO_TORCH_NO_EXPORT = (
     "import importlib.util as u, sys; sys.exit(any(u.find_spec(m) is not None for m in ('torch', 'export')))"
 )
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]  # the first test builds the image
 
 
 def _run(*args: str, timeout_s: float) -> subprocess.CompletedProcess[str]:
