@@ -175,11 +175,22 @@ def time_runs(run: Callable[[], Any], warmup: int, runs: int, threads: int) -> t
     return Timing(tuple(samples), first_s, share, os.getloadavg()[0]), out
 
 
+def _second_of_two(call: Callable[[], Any]) -> tuple[float, Any]:
+    """(wall seconds, result) of the second of two calls of `call` in a row."""
+    call()
+    start = time.perf_counter()
+    result = call()
+    return time.perf_counter() - start, result
+
+
 def time_interleaved(
     served: Callable[[], Any], local: Callable[[], Any], warmup: int, runs: int, threads: int
 ) -> tuple[Timing, Timing, Any]:
-    """`time_runs` of `served` and of `local`, one call of each in turn (a load spike hits both alike);
-    returns both timings (the first warm-up's time only in `served`'s) and the last output of `served`."""
+    """`runs` rounds of `served` twice, then `local` twice, the second call of each pair timed (a load spike
+    hits both alike); returns both timings (the first warm-up's time only in `served`'s) and the last output of
+    `served`. Why pairs: a call timed right after the other side's ran 7-11 % slower (docs/benchmarks.md:
+    onnxruntime keeps that side's idle threads spinning for ~50 ms, and the caches hold its tensors), while a
+    served request in a stream of them follows one of its own."""
     start = time.perf_counter()
     out = served()
     first_s = time.perf_counter() - start
@@ -191,12 +202,10 @@ def time_interleaved(
     local_s: list[float] = []
     cpu0, wall0 = time.process_time(), time.perf_counter()
     for _ in range(runs):
-        start = time.perf_counter()
-        out = served()
-        middle = time.perf_counter()
-        local()
-        served_s.append(middle - start)
-        local_s.append(time.perf_counter() - middle)
+        served_wall, out = _second_of_two(served)
+        local_wall, _ = _second_of_two(local)
+        served_s.append(served_wall)
+        local_s.append(local_wall)
     cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
     load = os.getloadavg()[0]
     share = cpu / (wall * threads) if wall > 0 else 0.0

@@ -18,7 +18,8 @@ each with every thread count of `--threads` and with the flip-averaging model (`
 model (`--model-noflip`) when given. `http` starts a real `mrm-serve` on 127.0.0.1 (default settings: the
 service picks its provider) with each of those models (`http-int8`: the int8 ones) and POSTs the frame file
 itself as multipart, asking for the
-service's default 16-bit PNG answer, each request followed by the same inference in this process: the `ovh ms`
+service's default 16-bit PNG answer, two requests followed by the same inference twice in this process, the
+second of each pair timed (`benchmarks.harness.time_interleaved`): the `ovh ms`
 column is served p50 minus in-process p50 (HTTP, multipart, decode, encode, thread hops); its cold start is
 the time from process start to `/readyz` 200.
 
@@ -349,8 +350,9 @@ def run_http(
     flip: bool = True,
 ) -> Result:
     """POST /v1/depth (multipart field `image`, 16-bit PNG answer: the service's defaults) to a fresh
-    `mrm-serve`, each request followed by the same inference in this process (`service.engine.session` with the
-    service's default settings, on the decoded upload). The latency is the client's; the overhead, served p50
+    `mrm-serve`, pairs of requests interleaved with pairs of the same inference in this process
+    (`benchmarks.harness.time_interleaved`; `service.engine.session` with the service's default settings, on the
+    decoded upload). The latency is the client's; the overhead, served p50
     minus in-process p50, is what HTTP, multipart parsing, decoding, encoding and thread hops add. The error
     figure comes from one more request for the float32 .npy answer. `flip`: whether `model` averages a flipped
     pass (its floor is two passes)."""

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -72,3 +74,24 @@ def test_engine_rows_run_the_served_session(tmp_path: Path) -> None:
     assert (session.provider, session.threads, session.precision) == (CPU_EP, 1, "f32")
     assert config.describe() == "CPU f32, 1 threads, 1 streams"
     assert session.predict(harness.read_frame(harness.DEFAULT_FRAME)).shape == (375, 1242)
+
+
+def test_interleaved_timing_takes_the_second_call_of_each_pair() -> None:
+    # Each side runs twice in a row and only the second call is timed, so a timed call follows one of its own
+    # (as a request in a stream does), never the other side's.
+    calls: list[str] = []
+    slow = {"served": 0.02, "local": 0.0}
+
+    def call(name: str) -> Callable[[], str]:
+        def run() -> str:
+            calls.append(name)
+            time.sleep(slow[name] if len(calls) % 2 else 0.0)  # the first of each pair is slow
+            return f"{name}{len(calls)}"
+
+        return run
+
+    served, local, out = harness.time_interleaved(call("served"), call("local"), warmup=1, runs=3, threads=1)
+    assert calls == ["served", "local"] + ["served", "served", "local", "local"] * 3
+    assert out == "served12"  # the last timed served call's output
+    assert len(served.samples_s) == len(local.samples_s) == 3
+    assert max(served.samples_s) < 0.02 <= served.first_s
