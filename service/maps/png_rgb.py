@@ -69,6 +69,11 @@ class _PlainPng:
     idat: list[memoryview]
 
 
+#: Rows of the Sub filter's running sum at a time: for a 1242-pixel RGB row its two scratch blocks (2 x 238 KB) fit
+#: in a core's L2 cache.
+_SCAN_ROWS = 64
+
+
 def decode_plain_png(data: bytes) -> np.ndarray | None:
     """(H, W, 3) uint8 RGB of a plain 8-bit RGB(A) PNG (module docstring), or None: not such a PNG, a chunk
     outside `PLAIN_CHUNKS`, a CRC error, a broken stream, or Average/Paeth rows without pyspng. Never raises."""
@@ -139,12 +144,41 @@ def _unfilter(pixels: np.ndarray, filters: np.ndarray) -> np.ndarray:
     """(H, W, C) uint8 filtered samples and their (H,) filters (None, Sub or Up) -> the samples. uint8 sums
     wrap modulo 256, as the PNG filter arithmetic does: Sub is a running sum along the row, Up adds the row
     above once it is final (so the Up rows go last, top to bottom)."""
+    height, width, channels = pixels.shape
+    samples = pixels.reshape(height, width * channels)  # (H, W*C)
     sub = filters == _FILTER_SUB
     if sub.all():
-        return np.cumsum(pixels, axis=1, dtype=np.uint8)
-    out = pixels.copy()
-    out[sub] = np.cumsum(pixels[sub], axis=1, dtype=np.uint8)
+        return _running_sum(samples, channels).reshape(pixels.shape)
+    out = samples.copy()
+    out[sub] = _running_sum(samples[sub], channels)
     for row in np.flatnonzero(filters == _FILTER_UP):
         if row:  # the first row's "row above" is zeros
             out[row] += out[row - 1]
+    return out.reshape(pixels.shape)
+
+
+def _running_sum(rows: np.ndarray, step: int) -> np.ndarray:
+    """(N, L) uint8 -> (N, L) uint8 with out[:, i] = rows[:, i] + out[:, i - step] (mod 256; rows[:, i] where
+    i < step): the Sub filter undone, `step` = bytes per pixel. `_SCAN_ROWS` rows at a time through `_scan`, so
+    that its two scratch blocks stay in cache and are allocated once."""
+    out = np.empty(rows.shape, np.uint8)
+    scratch = np.empty((2, min(_SCAN_ROWS, len(rows)), rows.shape[1]), np.uint8)
+    for start in range(0, len(rows), _SCAN_ROWS):
+        block = rows[start : start + _SCAN_ROWS]
+        out[start : start + len(block)] = _scan(block, scratch[:, : len(block)], step)
     return out
+
+
+def _scan(block: np.ndarray, scratch: np.ndarray, step: int) -> np.ndarray:
+    """(n, L) uint8 block -> its running sum along the rows with stride `step`, a view into `scratch` (2, n, L).
+    A Hillis-Steele scan, ceil(log2(L / step)) whole-block adds, because numpy runs those in SIMD where
+    `np.cumsum` along a row adds one sample at a time; exact, since sums modulo 256 are associative."""
+    now, spare = scratch[0], scratch[1]
+    now[...] = block
+    shift = step
+    while shift < block.shape[1]:
+        spare[:, :shift] = now[:, :shift]
+        np.add(now[:, shift:], now[:, :-shift], out=spare[:, shift:])
+        now, spare = spare, now
+        shift *= 2
+    return now

@@ -126,6 +126,28 @@ def test_rows_filtered_none_sub_and_up_are_undone_in_numpy(
     np.testing.assert_array_equal(decode_plain_png(data), pixels[..., :3])
 
 
+@pytest.mark.parametrize("channels", [3, 4])
+@pytest.mark.parametrize("width", [1, 2, 3, 5, 8, 64, 1242])
+def test_rows_all_filtered_sub_are_undone_at_every_width(
+    channels: int, width: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The running sum's doubling steps end on, before and past the row's end (the KITTI frame: 1242)."""
+    monkeypatch.setattr(png_rgb, "spng", None)
+    pixels = np.random.default_rng(width).integers(0, 256, (3, width, channels), dtype=np.uint8)
+    np.testing.assert_array_equal(decode_plain_png(_png(pixels, [1, 1, 1])), pixels[..., :3])
+
+
+@pytest.mark.parametrize("filters", [[1] * 131, [1, 2] * 65 + [1]])
+def test_sub_rows_across_blocks_of_the_running_sum(
+    filters: list[int], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """131 rows: two full blocks of `_SCAN_ROWS` and a short one (all Sub), or Sub rows between Up rows."""
+    monkeypatch.setattr(png_rgb, "spng", None)
+    assert png_rgb._SCAN_ROWS == 64  # the row counts above straddle its blocks
+    pixels = np.random.default_rng(len(set(filters))).integers(0, 256, (131, 37, 3), dtype=np.uint8)
+    np.testing.assert_array_equal(decode_plain_png(_png(pixels, filters)), pixels)
+
+
 @pytest.mark.parametrize("paeth_row", [1, 12])
 def test_a_paeth_row_goes_to_libspng(paeth_row: int, monkeypatch: pytest.MonkeyPatch) -> None:
     """Row 1 is found by the first rows' probe, row 12 only once the whole stream is inflated."""
