@@ -11,8 +11,10 @@ if [ ! -x /usr/bin/chromium ]; then
   if [ "$(id -u)" -eq 0 ]; then sudo=(); elif command -v sudo >/dev/null; then sudo=(sudo -n); else
     echo "test.sh: /usr/bin/chromium is missing and this is not root: apt-get install chromium" >&2; exit 1
   fi
-  "${sudo[@]}" env DEBIAN_FRONTEND=noninteractive apt-get update -q
-  "${sudo[@]}" env DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium
+  # A fresh machine's unattended upgrades, or a second run, may hold dpkg's lock: wait for it, up to 10 minutes.
+  apt=("${sudo[@]}" env DEBIAN_FRONTEND=noninteractive apt-get -o DPkg::Lock::Timeout=600)
+  "${apt[@]}" update -q
+  "${apt[@]}" install -y -q chromium
 fi
 .venv/bin/ruff check .
 .venv/bin/ruff format --check .
