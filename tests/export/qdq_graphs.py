@@ -23,11 +23,15 @@ class _Feeds:
 
 
 def quantized_module(
-    module: torch.nn.Module, feeds: Sequence[dict[str, np.ndarray]], folder: Path, op_types: Sequence[str]
+    module: torch.nn.Module,
+    feeds: Sequence[dict[str, np.ndarray]],
+    folder: Path,
+    op_types: Sequence[str],
+    reduce_range: bool = False,
 ) -> onnx.ModelProto:
     """`module` traced on `feeds[0]` (its inputs, named and ordered as that dict), exported to ONNX (opset 17) in
-    `folder`, and quantized by onnxruntime in QDQ format on `op_types` (uint8 activations, int8 weights, MinMax
-    over all of `feeds`)."""
+    `folder`, and quantized by onnxruntime in QDQ format on `op_types` (uint8 activations, int8 weights, 7-bit
+    ones with `reduce_range`, MinMax over all of `feeds`)."""
     from onnxruntime.quantization import QuantFormat, QuantType, quantize_static
 
     buffer = io.BytesIO()
@@ -50,5 +54,6 @@ def quantized_module(
         op_types_to_quantize=list(op_types),
         activation_type=QuantType.QUInt8,
         weight_type=QuantType.QInt8,
+        reduce_range=reduce_range,
     )
     return onnx.load(str(folder / "qdq.onnx"))

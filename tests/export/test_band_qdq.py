@@ -17,10 +17,16 @@ from onnx import numpy_helper
 
 from export.band_qdq import BAND_CHANNEL_MULTIPLE, quantize_scores
 from model.layers import correlation_1d
+from service.engine.cpu import EXACT_INT8_CLASSES, cpu_class, cpu_flags
 from tests.export.qdq_graphs import quantized_module
 
 SHAPE = (1, 3, 4, 70)  # (B, C, H, W): 70 columns, so the blocks pad x and cut the result too
 MAX_DISP = 5
+#: Weight bits, as `reduce_range` (7) or not (8). Widening the band regroups the convolution's input channels.
+#: Without VNNI or AMX, onnxruntime sums pairs of u8 x s8 products in saturating int16, so with 8-bit weights the
+#: output may then differ in the last step, as 3 of 1024 values did on an AVX2 CPU. 7-bit weights cannot
+#: saturate; the export uses them on such CPUs (`export.quantize_qdq`), and 8-bit ones where the sums are exact.
+WEIGHT_BITS = (7, 8)
 
 
 class Correlated(torch.nn.Module):
@@ -63,28 +69,42 @@ def _input(seed: int) -> dict[str, np.ndarray]:
     return {"x": np.random.default_rng(seed).standard_normal(SHAPE).astype(np.float32)}
 
 
-@pytest.fixture(scope="module")
-def qdq(tmp_path_factory: pytest.TempPathFactory) -> onnx.ModelProto:
+@pytest.fixture(scope="module", params=WEIGHT_BITS, ids=lambda bits: f"{bits}-bit")
+def qdq(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> onnx.ModelProto:
     """`Correlated` quantized as `export.quantize_qdq` quantizes the network (the layers; the data movements of
-    quantized tensors, which leaves the band's movements of the fp32 scores alone)."""
+    quantized tensors, which leaves the band's movements of the fp32 scores alone), with 7- or 8-bit weights."""
+    return _quantized(Correlated, tmp_path_factory.mktemp("band_qdq"), request.param)
+
+
+def _quantized(module: type[Correlated], folder: Path, bits: int) -> onnx.ModelProto:
     torch.manual_seed(0)
     feeds = [_input(seed) for seed in range(4)]
     ops = ["Conv", "Relu", "Transpose", "Reshape", "Gather", "Slice"]
-    return quantized_module(Correlated(), feeds, tmp_path_factory.mktemp("band_qdq"), ops)
+    return quantized_module(module(), feeds, folder, ops, reduce_range=bits == 7)
 
 
-def test_two_correlations_are_both_rewritten_bit_for_bit(tmp_path: Path) -> None:
-    torch.manual_seed(0)
-    feeds = [_input(seed) for seed in range(4)]
-    ops = ["Conv", "Relu", "Transpose", "Reshape", "Gather", "Slice"]
-    twice = quantized_module(TwiceCorrelated(), feeds, tmp_path, ops)
+@pytest.mark.parametrize("bits", WEIGHT_BITS, ids=lambda bits: f"{bits}-bit")
+def test_two_correlations_are_both_rewritten_bit_for_bit(tmp_path: Path, bits: int) -> None:
+    twice = _quantized(TwiceCorrelated, tmp_path, bits)
     moved, count = _moved(twice)
     assert count == 2
     matmuls = {node.output[0] for node in moved.graph.node if node.op_type == "MatMul"}
     readers = [node.op_type for node in moved.graph.node if set(node.input) & matmuls]
     assert len(matmuls) == 2 and readers == ["QuantizeLinear"] * 2
     onnx.checker.check_model(moved, full_check=True)
+    _skip_where_sums_saturate(twice)
     np.testing.assert_array_equal(_run(moved, 5), _run(twice, 5))
+
+
+def _skip_where_sums_saturate(model: onnx.ModelProto) -> None:
+    """Skip unless the model's int8 weights are 7-bit (|w| <= 64, `reduce_range`: 2 x 255 x 64 fits int16) or
+    this CPU sums u8 x s8 products exactly (WEIGHT_BITS)."""
+    weights = [
+        numpy_helper.to_array(t) for t in model.graph.initializer if t.data_type == onnx.TensorProto.INT8
+    ]
+    eight_bit = any(np.abs(w.astype(np.int16)).max() > 64 for w in weights)
+    if eight_bit and cpu_class(cpu_flags()) not in EXACT_INT8_CLASSES:
+        pytest.skip("8-bit weights: bit for bit only with VNNI or AMX dot products")
 
 
 def _moved(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int]:
@@ -123,6 +143,7 @@ def test_the_band_is_cut_out_of_quantized_scores(qdq: onnx.ModelProto) -> None:
 
 @pytest.mark.parametrize("seed", [5, 6])
 def test_the_output_is_the_same_bit_for_bit(qdq: onnx.ModelProto, seed: int) -> None:
+    _skip_where_sums_saturate(qdq)
     expected = _run(qdq, seed)
     assert np.abs(expected).max() > 0
     np.testing.assert_array_equal(_run(_moved(qdq)[0], seed), expected)
