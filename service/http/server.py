@@ -6,7 +6,8 @@ in one read (h11 bounds only incomplete ones) and no cap on open connections
 (its `limit_concurrency` answers 503 only once a request has arrived, so idle sockets still use up file
 descriptors until accept() fails). `GuardedH11Protocol` adds both per connection; the body deadline is the
 upload middleware's (`service.http.upload`). When the process does run out of descriptors, the event loop logs
-every failed accept with a traceback: `ResourceErrorFilter` turns those into one line per interval.
+every failed accept with a traceback: `ResourceErrorFilter` turns those into one line per interval, and drops
+the accept() retries that asyncio schedules for each of them and that fire after the server closed its socket.
 """
 
 from __future__ import annotations
@@ -72,14 +73,24 @@ def _is_resource_error(record: logging.LogRecord) -> bool:
     return "Too many open files" in record.getMessage()
 
 
+def _is_stale_accept_retry(record: logging.LogRecord) -> bool:
+    """asyncio's retry of accept() (`_start_serving`, scheduled a second after each accept that ran out of a
+    resource) that fired after the listening socket closed: a ValueError on fd -1, with nothing left to retry."""
+    exc = record.exc_info[1] if record.exc_info else None
+    return isinstance(exc, ValueError) and "_start_serving" in record.getMessage()
+
+
 class ResourceErrorFilter(logging.Filter):
-    """Handler filter: out-of-descriptor records (any logger) pass once per interval, as one line."""
+    """Handler filter: out-of-descriptor records (any logger) pass once per interval, as one line; stale accept()
+    retries (`_is_stale_accept_retry`, one per failed accept: thousands at a shutdown) do not pass."""
 
     def __init__(self, interval_s: float = RESOURCE_LOG_INTERVAL_S) -> None:
         super().__init__()
         self._limit = RateLimitedLog(log, interval_s)
 
     def filter(self, record: logging.LogRecord) -> bool:
+        if _is_stale_accept_retry(record):
+            return False
         if not _is_resource_error(record):
             return True
         held_back = self._limit.allow()

@@ -11,6 +11,7 @@ import json
 import logging
 import os
 import resource
+import signal
 import socket
 import struct
 import subprocess
@@ -186,9 +187,11 @@ def test_connections_past_the_cap_are_refused_with_503(guarded: ServerProcess) -
     assert wait_for(lambda: httpx.get(f"{guarded.base_url}/healthz", timeout=5).status_code == 200, 5)
 
 
-def test_idle_sockets_under_a_low_file_limit_neither_hang_healthz_nor_flood_the_log(
-    tmp_path: Path, model_path: Path
-) -> None:
+def _serve_under_a_low_file_limit(
+    tmp_path: Path, model_path: Path, env: dict[str, str] | None = None
+) -> ServerProcess:
+    """mrm-serve (CPU provider, 2 s header deadline, `env` added) under `ulimit -n 160`, ready."""
+
     def low_file_limit() -> None:
         resource.setrlimit(resource.RLIMIT_NOFILE, (160, 160))
 
@@ -200,14 +203,25 @@ def test_idle_sockets_under_a_low_file_limit_neither_hang_healthz_nor_flood_the_
             stdout=log,
             stderr=subprocess.STDOUT,
             preexec_fn=low_file_limit,
-            env={**os.environ, "MRM_PROVIDER": "cpu", "MRM_HEADER_TIMEOUT_S": "2"},
+            env={**os.environ, "MRM_PROVIDER": "cpu", "MRM_HEADER_TIMEOUT_S": "2", **(env or {})},
         )
     proc = ServerProcess(process, f"http://127.0.0.1:{port}", log_path)
+    proc.wait_until("/readyz", 200)
+    return proc
+
+
+def _open_sockets(proc: ServerProcess, count: int) -> list[socket.socket]:
+    port = int(proc.base_url.rsplit(":", 1)[1])
+    return [socket.create_connection(("127.0.0.1", port), timeout=5) for _ in range(count)]
+
+
+def test_idle_sockets_under_a_low_file_limit_neither_hang_healthz_nor_flood_the_log(
+    tmp_path: Path, model_path: Path
+) -> None:
+    proc = _serve_under_a_low_file_limit(tmp_path, model_path)
     sockets: list[socket.socket] = []
     try:
-        proc.wait_until("/readyz", 200)
-        for _ in range(200):
-            sockets.append(socket.create_connection(("127.0.0.1", port), timeout=5))
+        sockets = _open_sockets(proc, 200)
         start = time.monotonic()
         response = httpx.get(f"{proc.base_url}/healthz", timeout=5)
         assert response.status_code in (200, 503) and time.monotonic() - start < 3
@@ -221,6 +235,27 @@ def test_idle_sockets_under_a_low_file_limit_neither_hang_healthz_nor_flood_the_
     text = proc.log()
     assert "lowered to" in text  # max_connections fitted to the file limit
     assert text.count("Too many open files") <= 1 and "Traceback" not in text
+
+
+def test_a_shutdown_right_after_running_out_of_descriptors_logs_no_traceback(
+    tmp_path: Path, model_path: Path
+) -> None:
+    """asyncio retries accept() a second after each failed one, once per failed accept; retries that fire after
+    the listening socket closed find fd -1. An upload still arriving keeps the stopping server's loop running
+    (here until its 2 s body deadline), so those retries fire; the log still has no traceback."""
+    proc = _serve_under_a_low_file_limit(tmp_path, model_path, {"MRM_BODY_TIMEOUT_S": "2"})
+    port = int(proc.base_url.rsplit(":", 1)[1])
+    head = "POST /v1/depth HTTP/1.1\nHost: x\nContent-Type: image/png\nContent-Length: 100000\n\n"
+    sockets = [raw_request(port, head, SMALL_PNG[:64])]
+    try:
+        sockets += _open_sockets(proc, 200)
+        assert proc.stop() == -signal.SIGTERM  # graceful: uvicorn re-raises the signal it caught
+    finally:
+        for sock in sockets:
+            sock.close()
+    text = proc.log()
+    assert "Too many open files" in text  # it did run out
+    assert "Traceback" not in text and "Invalid file descriptor" not in text
 
 
 def test_out_of_descriptor_records_pass_once_per_interval_as_one_line() -> None:
@@ -239,10 +274,13 @@ def test_out_of_descriptor_records_pass_once_per_interval_as_one_line() -> None:
         error = OSError(errno.EMFILE, "Too many open files")
         for _ in range(1000):
             logger.error("socket.accept() out of system resource\nsocket: <...>", exc_info=error)
+        stale = ValueError("Invalid file descriptor: -1")  # as asyncio logs a retry after the socket closed
+        logger.error("Exception in callback BaseSelectorEventLoop._start_serving(<function>)", exc_info=stale)
         logger.error("an unrelated error")
+        logger.error("Exception in callback Other.callback()", exc_info=stale)
     finally:
         logger.removeHandler(handler)
-    assert len(records) == 2
+    assert len(records) == 3 and records[2].exc_info is not None  # other ValueErrors keep their traceback
     first = records[0]
     assert first.exc_info is None and "\n" not in first.getMessage()
     assert "Too many open files" in first.getMessage()
