@@ -249,12 +249,12 @@ def test_a_shutdown_right_after_running_out_of_descriptors_logs_no_traceback(
     sockets = [raw_request(port, head, SMALL_PNG[:64])]
     try:
         sockets += _open_sockets(proc, 200)
+        assert wait_for(lambda: "Too many open files" in proc.log(), 20), "the server never ran out"
         assert proc.stop() == -signal.SIGTERM  # graceful: uvicorn re-raises the signal it caught
     finally:
         for sock in sockets:
             sock.close()
     text = proc.log()
-    assert "Too many open files" in text  # it did run out
     assert "Traceback" not in text and "Invalid file descriptor" not in text
 
 
