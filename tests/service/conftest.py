@@ -14,7 +14,7 @@ import subprocess
 import sys
 import time
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -224,6 +224,10 @@ class ServerProcess:
     log_path: Path
     _log_handle: object = field(repr=False, default=None)
 
+    @property
+    def port(self) -> int:
+        return int(self.base_url.rsplit(":", 1)[1])
+
     def log(self) -> str:
         return self.log_path.read_text(errors="replace")
 
@@ -254,8 +258,14 @@ class ServerProcess:
         return self.process.returncode
 
 
-def start_server(log_dir: Path, *args: str, env: dict[str, str] | None = None) -> ServerProcess:
-    """Start `mrm-serve --host 127.0.0.1 --port <free> ARGS` (`env` added); does not wait until ready."""
+def start_server(
+    log_dir: Path,
+    *args: str,
+    env: dict[str, str] | None = None,
+    preexec_fn: Callable[[], None] | None = None,
+) -> ServerProcess:
+    """Start `mrm-serve --host 127.0.0.1 --port <free> ARGS` (`env` added, `preexec_fn` run in the child first,
+    e.g. to set a resource limit); does not wait until ready."""
     port = free_port()
     log_path = log_dir / f"mrm-serve-{port}.log"
     handle = log_path.open("wb")
@@ -265,6 +275,7 @@ def start_server(log_dir: Path, *args: str, env: dict[str, str] | None = None) -
         stderr=subprocess.STDOUT,
         env={**os.environ, **(env or {})},
         cwd=REPO,
+        preexec_fn=preexec_fn,
     )
     return ServerProcess(process, f"http://127.0.0.1:{port}", log_path, handle)
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 import errno
 import json
 import logging
-import os
 import resource
 import signal
 import socket
@@ -37,9 +36,9 @@ from tests.conftest import ModuleDir
 from tests.service.conftest import (
     SERVE,
     ServerProcess,
-    free_port,
     png_bomb_header,
     ready_server,
+    start_server,
     wait_ready,
 )
 from tests.service.live import (
@@ -139,7 +138,7 @@ def test_png_answers_are_not_capped_by_max_output_bytes(client: TestClient) -> N
 
 
 def test_a_slowloris_client_is_answered_408_and_closed(guarded: ServerProcess) -> None:
-    port = int(guarded.base_url.rsplit(":", 1)[1])
+    port = guarded.port
     sockets = [raw_request(port, "POST /v1/depth HTTP/1.1\nHost: x\n") for _ in range(5)]
     start = time.monotonic()
     for _ in range(4):  # keep dripping header bytes: each one resets no deadline
@@ -155,7 +154,7 @@ def test_a_slowloris_client_is_answered_408_and_closed(guarded: ServerProcess) -
 
 
 def test_an_idle_keep_alive_connection_is_closed(guarded: ServerProcess) -> None:
-    port = int(guarded.base_url.rsplit(":", 1)[1])
+    port = guarded.port
     sock = raw_request(port, "GET /healthz HTTP/1.1\nHost: x\n\n")
     start = time.monotonic()
     answer = read_all(sock, timeout_s=5)
@@ -163,7 +162,7 @@ def test_an_idle_keep_alive_connection_is_closed(guarded: ServerProcess) -> None
 
 
 def test_a_content_length_larger_than_the_body_is_408_after_body_timeout(guarded: ServerProcess) -> None:
-    port = int(guarded.base_url.rsplit(":", 1)[1])
+    port = guarded.port
     head = "POST /v1/depth HTTP/1.1\nHost: x\nContent-Type: image/png\nContent-Length: 100000\n\n"
     sock = raw_request(port, head, SMALL_PNG)
     start = time.monotonic()
@@ -174,7 +173,7 @@ def test_a_content_length_larger_than_the_body_is_408_after_body_timeout(guarded
 
 
 def test_connections_past_the_cap_are_refused_with_503(guarded: ServerProcess) -> None:
-    port = int(guarded.base_url.rsplit(":", 1)[1])
+    port = guarded.port
     idle = [socket.create_connection(("127.0.0.1", port), timeout=5) for _ in range(8)]
     try:
         time.sleep(0.2)
@@ -195,24 +194,14 @@ def _serve_under_a_low_file_limit(
     def low_file_limit() -> None:
         resource.setrlimit(resource.RLIMIT_NOFILE, (160, 160))
 
-    port = free_port()
-    log_path = tmp_path / "serve.log"
-    with log_path.open("wb") as log:
-        process = subprocess.Popen(
-            [str(SERVE), "--host", "127.0.0.1", "--port", str(port), "--model", str(model_path)],
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            preexec_fn=low_file_limit,
-            env={**os.environ, "MRM_PROVIDER": "cpu", "MRM_HEADER_TIMEOUT_S": "2", **(env or {})},
-        )
-    proc = ServerProcess(process, f"http://127.0.0.1:{port}", log_path)
+    settings = {"MRM_PROVIDER": "cpu", "MRM_HEADER_TIMEOUT_S": "2", **(env or {})}
+    proc = start_server(tmp_path, "--model", str(model_path), env=settings, preexec_fn=low_file_limit)
     proc.wait_until("/readyz", 200)
     return proc
 
 
 def _open_sockets(proc: ServerProcess, count: int) -> list[socket.socket]:
-    port = int(proc.base_url.rsplit(":", 1)[1])
-    return [socket.create_connection(("127.0.0.1", port), timeout=5) for _ in range(count)]
+    return [socket.create_connection(("127.0.0.1", proc.port), timeout=5) for _ in range(count)]
 
 
 def test_idle_sockets_under_a_low_file_limit_neither_hang_healthz_nor_flood_the_log(
@@ -244,9 +233,8 @@ def test_a_shutdown_right_after_running_out_of_descriptors_logs_no_traceback(
     the listening socket closed find fd -1. An upload still arriving keeps the stopping server's loop running
     (here until its 2 s body deadline), so those retries fire; the log still has no traceback."""
     proc = _serve_under_a_low_file_limit(tmp_path, model_path, {"MRM_BODY_TIMEOUT_S": "2"})
-    port = int(proc.base_url.rsplit(":", 1)[1])
     head = "POST /v1/depth HTTP/1.1\nHost: x\nContent-Type: image/png\nContent-Length: 100000\n\n"
-    sockets = [raw_request(port, head, SMALL_PNG[:64])]
+    sockets = [raw_request(proc.port, head, SMALL_PNG[:64])]
     try:
         sockets += _open_sockets(proc, 200)
         assert wait_for(lambda: "Too many open files" in proc.log(), 20), "the server never ran out"
@@ -297,7 +285,7 @@ def test_the_connection_cap_fits_the_file_limit() -> None:
 
 
 def test_a_disconnect_mid_upload_is_one_info_line_and_a_499(guarded: ServerProcess) -> None:
-    port = int(guarded.base_url.rsplit(":", 1)[1])
+    port = guarded.port
     before = metric_value(
         httpx.get(f"{guarded.base_url}/metrics").text, 'mrm_http_requests_total{method="POST"'
     )

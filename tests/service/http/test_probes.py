@@ -265,14 +265,14 @@ def _status_line(sock: socket.socket) -> bytes:
 
 @pytest.mark.parametrize("size", [20 * 1024, 100 * 1024, 400 * 1024])
 def test_a_head_over_the_cap_in_one_write_is_431(server: ServerProcess, size: int) -> None:
-    port = int(server.base_url.rsplit(":", 1)[1])
+    port = server.port
     with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
         sock.sendall(_head(size))
         assert _status_line(sock) == b"HTTP/1.1 431 Request Header Fields Too Large"
 
 
 def test_a_head_over_the_cap_in_many_small_writes_is_431(server: ServerProcess) -> None:
-    port = int(server.base_url.rsplit(":", 1)[1])
+    port = server.port
     head = _head(40 * 1024)
     with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
@@ -285,7 +285,7 @@ def test_a_head_over_the_cap_in_many_small_writes_is_431(server: ServerProcess) 
 
 
 def test_a_head_under_the_cap_is_served_and_keep_alive_counts_each_head(server: ServerProcess) -> None:
-    port = int(server.base_url.rsplit(":", 1)[1])
+    port = server.port
     with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
         for _ in range(3):  # three heads of 10 KiB on one connection: each under the cap, together over it
             sock.sendall(_head(10 * 1024))
@@ -311,7 +311,7 @@ def test_extreme_maps_encode_without_numpy_warnings() -> None:
 
 @pytest.mark.parametrize(("path", "key"), [("/v1/model", "detail"), ("/v2/health/ready", "error")])
 def test_the_431_body_has_the_protocols_error_field(server: ServerProcess, path: str, key: str) -> None:
-    port = int(server.base_url.rsplit(":", 1)[1])
+    port = server.port
     with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
         sock.sendall(_head(30 * 1024, path))
         answer = read_all(sock, timeout_s=10)
