@@ -188,9 +188,9 @@ def time_interleaved(
 ) -> tuple[Timing, Timing, Any]:
     """`runs` rounds of `served` twice, then `local` twice, the second call of each pair timed (a load spike
     hits both alike); returns both timings (the first warm-up's time only in `served`'s) and the last output of
-    `served`. Why pairs: a call timed right after the other side's ran 7-11 % slower (docs/benchmarks.md:
-    onnxruntime keeps that side's idle threads spinning for ~50 ms, and the caches hold its tensors), while a
-    served request in a stream of them follows one of its own."""
+    `served`. Why pairs: a call timed right after the other side's ran slower (docs/benchmarks.md#method:
+    onnxruntime keeps that side's idle threads spinning, and the caches hold its tensors), while a served request
+    in a stream of them follows one of its own."""
     start = time.perf_counter()
     out = served()
     first_s = time.perf_counter() - start
